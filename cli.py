@@ -1,0 +1,168 @@
+"""The `cloudstudio` command line: every stage the editor runs, as a subcommand.
+
+Kept import-light: each subcommand imports its module when it runs, so `cloudstudio --help`
+answers instantly. User-input problems (cloudstudio.io.errors.UserError) print what went wrong
+and what to do, and exit with status 2; Ctrl-C exits 130 and leaves no half-written project.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from cloudstudio import __version__
+
+EPILOG = """Typical use:
+  cloudstudio demo                         build the demo room and reconstruct its cameras
+  cloudstudio ingest room.mp4 -o myroom    phone video (or photo folder) -> project
+  cloudstudio bench sfm --scene synthetic --json sfm.json
+"""
+
+
+class StageBars:
+    """progress(stage, done, total) -> one tqdm bar per stage on stderr (main thread only)."""
+
+    LABELS = {"capture": "Extracting frames", "features": "Finding features",
+              "matching": "Matching frames", "mapping": "Finding camera positions",
+              "render": "Rendering the demo room"}
+
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled
+        self.stage: str | None = None
+        self.bar = None
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+        if stage != self.stage:
+            self.close()
+            self.stage = stage
+            self.bar = tqdm(total=total, desc=self.LABELS.get(stage, stage), unit="frame"
+                            if stage in ("capture", "features", "mapping", "render") else "pair",
+                            file=sys.stderr, dynamic_ncols=True, leave=True)
+        if self.bar is not None:
+            self.bar.total = total
+            self.bar.n = done
+            self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _cmd_ingest(args: argparse.Namespace) -> int:
+    from cloudstudio.io.capture import CaptureConfig
+    from cloudstudio.io.ingest import ingest
+    from cloudstudio.io.sfm import SfMConfig
+    bars = StageBars(not args.quiet)
+    try:
+        summary = ingest(args.source, args.out, overwrite=args.overwrite,
+                         capture_config=CaptureConfig(max_frames=args.max_frames, max_side=args.max_side),
+                         sfm_config=SfMConfig(max_image_side=args.sfm_side), progress=bars)
+    finally:
+        bars.close()
+    print("\n".join(summary.lines()))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from cloudstudio.io.demo import run_demo
+    bars = StageBars(not args.quiet)
+    try:
+        summary = run_demo(Path(args.out), progress=bars)
+    finally:
+        bars.close()
+    print("\n".join(summary.lines()))
+    print(f"\nThe demo project is ready: {summary.project}")
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from cloudstudio.io.synthetic import named_scene, write_scene
+    spec = named_scene(args.scene)
+    bars = StageBars(not args.quiet)
+    try:
+        written = write_scene(Path(args.out), spec, progress=lambda d, t, *_: bars("render", d, t))
+    finally:
+        bars.close()
+    print(f"Wrote synthetic scene '{args.scene}' to {getattr(written, 'root', args.out)}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.suite == "sfm":
+        from cloudstudio.bench.sfm import main as bench_sfm
+        return bench_sfm(args)
+    raise SystemExit(f"unknown benchmark suite {args.suite}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cloudstudio", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
+        description="Phone video of a room -> cameras, radiance field, labels, edits and exports.")
+    parser.add_argument("--version", action="version", version=f"cloudstudio {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("ingest", help="video or photo folder -> new project with cameras",
+                       description="Pick sharp keyframes from a video (H.264, HEVC, mp4v, VP9 ...) or "
+                       "take a folder of photos, find the camera positions (pycolmap) and write a "
+                       "project folder.")
+    p.add_argument("source", help="a video file or a folder of photos")
+    p.add_argument("-o", "--out", required=True, help="project folder to create (must not exist)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing project (only once the new one is complete)")
+    p.add_argument("--max-frames", type=int, default=150, help="keyframe budget (default 150)")
+    p.add_argument("--max-side", type=int, default=1280, help="working resolution, longest side px")
+    p.add_argument("--sfm-side", type=int, default=1024, help="longest side px used for SIFT")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_ingest)
+
+    p = sub.add_parser("demo", help="build the built-in demo room and ingest it (no input needed)")
+    p.add_argument("--out", default="cloudstudio-demo", help="folder for the demo (default ./cloudstudio-demo)")
+    p.add_argument("--no-gui", action="store_true", help="never open a window")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("synth", help="render a synthetic ground-truth room (frames, video, masks)")
+    p.add_argument("scene", help="demo, bench-room, or room-<layout>-<seed>")
+    p.add_argument("-o", "--out", required=True, help="folder to write")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("bench", help="benchmarks: speed against error")
+    bsub = p.add_subparsers(dest="suite", metavar="SUITE", required=True)
+    b = bsub.add_parser("sfm", help="SfM registered fraction and pose error against time")
+    b.add_argument("--scene", required=True,
+                   help="synthetic, fountain-P11, Herz-Jesus-P8, beer or room_video")
+    b.add_argument("--json", help="write the figures to this JSON file")
+    b.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
+    b.add_argument("--work", default=None, help="keep working files here (default: a temp folder)")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `cloudstudio` console script; returns the exit status."""
+    from cloudstudio.io.errors import UserError
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 0
+    try:
+        return func(args)
+    except UserError as exc:
+        print(f"\nError: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nCancelled. Nothing half-finished was left behind.", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

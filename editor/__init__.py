@@ -1,0 +1,1 @@
+"""cloudstudio.editor"""

@@ -1,0 +1,211 @@
+"""The project folder (DESIGN.md section 3): one capture, everything derived from it.
+
+Layout::
+
+    PROJECT/
+      project.json          schema-versioned document: source, settings, stage records, edits
+      frames/               keyframes at the working resolution (00000.jpg ...)
+      sfm/                  database.db, sparse/0 (COLMAP model), scene.json (our cameras)
+      model/                checkpoints (state dicts + JSON config; never pickled code)
+      labels/  exports/
+      logs/cloudstudio.log  rotating log: every stage, its timing and every error
+
+Rules: every write is atomic (io.atomic); `project.json` is validated on open and a newer schema
+or a damaged file is refused with a ProjectError, never half-read. Thread affinity: a Project is
+owned by one thread at a time (the CLI's main thread or the editor's job worker); `save()` may be
+called from that thread only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import logging
+import logging.handlers
+import os
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+from cloudstudio import __version__
+from cloudstudio.io.atomic import atomic_write_json
+from cloudstudio.io.errors import ProjectError
+
+SCHEMA_VERSION = 1
+PROJECT_FILE = "project.json"
+SUBDIRS = ("frames", "sfm", "model", "labels", "exports", "logs")
+_REQUIRED = {"schema_version": int, "app_version": str, "created": str, "source": dict,
+             "settings": dict, "stages": dict, "edits": list}
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+@dataclass
+class Project:
+    """An open project folder. Create with :meth:`create` or :meth:`open`, never directly."""
+
+    root: Path
+    doc: dict[str, Any] = field(default_factory=dict)
+
+    # ---- locations -------------------------------------------------------------------------
+    @property
+    def frames_dir(self) -> Path:
+        return self.root / "frames"
+
+    @property
+    def sfm_dir(self) -> Path:
+        return self.root / "sfm"
+
+    @property
+    def model_dir(self) -> Path:
+        return self.root / "model"
+
+    @property
+    def labels_dir(self) -> Path:
+        return self.root / "labels"
+
+    @property
+    def exports_dir(self) -> Path:
+        return self.root / "exports"
+
+    @property
+    def log_path(self) -> Path:
+        return self.root / "logs" / "cloudstudio.log"
+
+    # ---- life cycle ------------------------------------------------------------------------
+    @classmethod
+    def create(cls, root: Path | str, source: dict[str, Any] | None = None,
+               settings: dict[str, Any] | None = None) -> "Project":
+        """Make a new project in `root`, which must not exist or be an empty folder."""
+        root = Path(root)
+        if root.exists() and (not root.is_dir() or any(root.iterdir())):
+            raise ProjectError(f"'{root}' already exists and is not empty.",
+                               "Choose another output folder, or pass --overwrite to replace it.")
+        try:
+            for sub in SUBDIRS:
+                (root / sub).mkdir(parents=True, exist_ok=True)
+        except PermissionError as exc:
+            raise ProjectError(f"Cannot create the project folder '{root}': permission denied.",
+                               "Choose an output folder you can write to.") from exc
+        doc = {"schema_version": SCHEMA_VERSION, "app_version": __version__, "created": _now(),
+               "modified": _now(), "source": dict(source or {}), "settings": dict(settings or {}),
+               "stages": {}, "edits": []}
+        project = cls(root=root, doc=doc)
+        project.save()
+        return project
+
+    @classmethod
+    def open(cls, root: Path | str) -> "Project":
+        """Open an existing project, validating project.json completely before returning."""
+        root = Path(root)
+        path = root / PROJECT_FILE
+        if not path.is_file():
+            raise ProjectError(f"'{root}' is not a cloudstudio project (no {PROJECT_FILE}).",
+                               "Open the folder that `cloudstudio ingest` created, or ingest a video first.")
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ProjectError(f"The project file '{path}' is damaged ({exc}).",
+                               "Restore it from a backup, or ingest the capture again.") from exc
+        validate_document(doc, path)
+        for sub in SUBDIRS:
+            (root / sub).mkdir(exist_ok=True)
+        return cls(root=root, doc=doc)
+
+    def save(self) -> None:
+        """Write project.json atomically."""
+        self.doc["modified"] = _now()
+        try:
+            atomic_write_json(self.root / PROJECT_FILE, self.doc)
+        except PermissionError as exc:
+            raise ProjectError(f"Cannot save '{self.root / PROJECT_FILE}': permission denied.",
+                               "Make the project folder writable, or copy it somewhere you can write.") from exc
+
+    # ---- logging and stages ----------------------------------------------------------------
+    def logger(self) -> logging.Logger:
+        """This project's logger, writing to logs/cloudstudio.log (5 MB, 3 backups)."""
+        log = logging.getLogger(f"cloudstudio.project.{self.root.resolve()}")
+        target = str(self.log_path.resolve())
+        if not any(getattr(h, "baseFilename", None) == target for h in log.handlers):
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            handler = logging.handlers.RotatingFileHandler(target, maxBytes=5_000_000, backupCount=3,
+                                                           encoding="utf-8")
+            handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+            log.addHandler(handler)
+            log.setLevel(logging.DEBUG)
+            log.propagate = False
+        return log
+
+    def close_log(self) -> None:
+        """Close the log file handles (tests and the editor call this before deleting folders)."""
+        log = logging.getLogger(f"cloudstudio.project.{self.root.resolve()}")
+        for h in list(log.handlers):
+            h.close()
+            log.removeHandler(h)
+
+    @contextlib.contextmanager
+    def stage(self, name: str) -> Iterator[dict[str, Any]]:
+        """Run one pipeline stage: log its start, timing and any error; record it in project.json.
+
+        Yields a dict the stage fills with its own figures (saved under stages[name]).
+        """
+        log = self.logger()
+        record: dict[str, Any] = {}
+        log.info("stage %s: start", name)
+        t0 = time.perf_counter()
+        try:
+            yield record
+        except BaseException as exc:
+            seconds = time.perf_counter() - t0
+            log.error("stage %s: failed after %.2f s: %s\n%s", name, seconds, exc, traceback.format_exc())
+            self.doc["stages"][name] = {**record, "ok": False, "seconds": round(seconds, 3),
+                                        "error": str(exc), "finished": _now()}
+            with contextlib.suppress(ProjectError, OSError):
+                self.save()
+            raise
+        seconds = time.perf_counter() - t0
+        self.doc["stages"][name] = {**record, "ok": True, "seconds": round(seconds, 3), "finished": _now()}
+        log.info("stage %s: done in %.2f s %s", name, seconds, json.dumps(record, default=str)[:2000])
+        self.save()
+
+
+def validate_document(doc: Any, path: Path | str = PROJECT_FILE) -> None:
+    """Raise ProjectError unless `doc` is a complete project document this version can read."""
+    if not isinstance(doc, dict):
+        raise ProjectError(f"The project file '{path}' is damaged (not a JSON object).",
+                           "Restore it from a backup, or ingest the capture again.")
+    version = doc.get("schema_version")
+    if isinstance(version, int) and version > SCHEMA_VERSION:
+        raise ProjectError(
+            f"The project '{path}' was made by a newer cloudstudio (schema {version}; this is "
+            f"{__version__}, schema {SCHEMA_VERSION}).", "Update cloudstudio to open it.")
+    for key, kind in _REQUIRED.items():
+        if not isinstance(doc.get(key), kind) or isinstance(doc.get(key), bool):
+            raise ProjectError(f"The project file '{path}' is damaged: '{key}' is missing or not a "
+                               f"{kind.__name__}.", "Restore it from a backup, or ingest the capture again.")
+    if version < 1:
+        raise ProjectError(f"The project file '{path}' has an invalid schema_version {version}.",
+                           "Restore it from a backup, or ingest the capture again.")
+
+
+def check_writable_parent(target: Path) -> None:
+    """Fail early (before any work) if a project cannot be created at `target`.
+
+    Probes by creating and deleting a file, because permission bits alone say nothing for root
+    or for read-only mounts.
+    """
+    parent = Path(os.path.abspath(target)).parent
+    while not parent.exists():
+        parent = parent.parent
+    probe = parent / f".cloudstudio-write-probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ProjectError(f"Cannot write to '{parent}' ({exc.strerror or exc}).",
+                           "Choose an output folder you can write to (e.g. in your home folder).") from exc

@@ -1,0 +1,88 @@
+"""A project's cameras on disk: sfm/scene.json (+ sfm/points.ply), read back as SceneData.
+
+scene.json holds, in capture coordinates (COLMAP's frame) and the cloudstudio.io.cameras
+convention: frame names, per-frame intrinsics, c2w matrices, the up vector, and the similarity
+`normalization` (4x4, capture -> model frame: up = +z, centred, cameras and points within about
+[-1, 1]) so anything computed in the model frame can be taken back to capture coordinates with its
+inverse. Points are a binary PLY with colours, so any point-cloud tool can open them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cloudstudio.io.atomic import atomic_write_bytes, atomic_write_json
+from cloudstudio.io.errors import ProjectError
+
+SCENE_SCHEMA = 1
+
+
+def write_points_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Binary little-endian PLY with float32 x y z and uint8 red green blue; written atomically."""
+    xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
+    rgb = np.asarray(rgb, np.uint8).reshape(-1, 3)
+    rec = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec["red"], rec["green"], rec["blue"] = rgb.T
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(rec)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    atomic_write_bytes(path, header.encode("ascii") + rec.tobytes())
+
+
+def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a PLY written by write_points_ply (any PLY with x y z [+ colours] via trimesh)."""
+    import trimesh
+    cloud = trimesh.load(path, process=False)
+    xyz = np.asarray(cloud.vertices, np.float32)
+    colors = getattr(getattr(cloud, "visual", None), "vertex_colors", None)
+    rgb = np.asarray(colors, np.uint8)[:, :3] if colors is not None and len(colors) == len(xyz) \
+        else np.full((len(xyz), 3), 128, np.uint8)
+    return xyz, rgb
+
+
+def save_scene(sfm_dir: Path, result, up: np.ndarray, normalization: np.ndarray, stats: dict) -> None:
+    """Write scene.json and points.ply for an SfMResult (see cloudstudio.io.sfm)."""
+    write_points_ply(sfm_dir / "points.ply", result.points, result.colors)
+    doc = {"schema": SCENE_SCHEMA, "frames": result.names,
+           "intrinsics": [k.to_dict() for k in result.intrinsics],
+           "c2w": [np.asarray(m, float).tolist() for m in result.c2w],
+           "up": np.asarray(up, float).tolist(),
+           "normalization": np.asarray(normalization, float).tolist(),
+           "stats": stats}
+    atomic_write_json(sfm_dir / "scene.json", doc)
+
+
+def load_scene(project_root: Path, holdout_every: int = 8):
+    """SceneData of an ingested project (capture coordinates; see module docstring)."""
+    from cloudstudio.io.cameras import Intrinsics
+    from cloudstudio.io.dataset import SceneData
+    path = Path(project_root) / "sfm" / "scene.json"
+    if not path.is_file():
+        raise ProjectError(f"The project '{project_root}' has no cameras yet ({path} is missing).",
+                           "Run `cloudstudio ingest` on a video or photo folder first.")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        if doc.get("schema", 0) > SCENE_SCHEMA:
+            raise ProjectError(f"'{path}' was written by a newer cloudstudio.", "Update cloudstudio.")
+        frames_dir = Path(project_root) / "frames"
+        c2w = np.asarray(doc["c2w"], np.float64).reshape(-1, 4, 4)
+        intr = [Intrinsics.from_dict(d) for d in doc["intrinsics"]]
+        names = list(doc["frames"])
+        if not (len(names) == len(intr) == len(c2w)) or not np.isfinite(c2w).all():
+            raise ValueError("frames, intrinsics and c2w disagree or hold non-finite numbers")
+        up = np.asarray(doc["up"], np.float64).reshape(3)
+        norm = np.asarray(doc["normalization"], np.float64).reshape(4, 4)
+    except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
+        raise ProjectError(f"The camera file '{path}' is damaged ({exc}).",
+                           "Run `cloudstudio ingest` again to recompute the cameras.") from exc
+    xyz, rgb = read_points_ply(path.with_name("points.ply"))
+    scene = SceneData(image_paths=[frames_dir / n for n in names], intrinsics=intr, c2w=c2w,
+                      points=xyz, point_colors=rgb, up=up, train_indices=[], test_indices=[],
+                      metadata={"normalization": norm.tolist(), "stats": doc.get("stats", {})})
+    return scene.split(holdout_every=holdout_every)

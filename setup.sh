@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Sets up everything cloudstudio needs on a fresh Debian machine (as root or with sudo):
+# system libraries, the virtual environment .venv/ in the repository root, and the package.
+set -euo pipefail
+cd "$(dirname "$0")"
+SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+need=()
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglu1-mesa libusb-1.0-0 libgomp1 xvfb; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
+done
+if [ ${#need[@]} -gt 0 ]; then
+  echo "Installing system packages: ${need[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}"
+fi
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null || PY=python3
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip setuptools wheel
+# torch pinned to the CPU build that is on this kind of machine (an unpinned torch pulls CUDA).
+.venv/bin/python -m pip install -q "torch==2.13.0"
+.venv/bin/python -m pip install -q -e ".[test]"
+# pyrender first, then PyOpenGL in a separate call (one resolver run falls back to pyrender 0.1.18).
+.venv/bin/python -m pip install -q "pyrender==0.1.45"
+.venv/bin/python -m pip install -q "PyOpenGL==3.1.10"
+echo "cloudstudio is set up: $(.venv/bin/cloudstudio --version)"
