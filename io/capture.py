@@ -315,16 +315,17 @@ def _skipped_warning(folder: Path, names: list[str]) -> str:
 
 def _load_photo(path: Path, max_side: int) -> np.ndarray:
     """RGB uint8 (h, w, 3), EXIF orientation applied, at the working resolution."""
+    import cv2
     from PIL import Image, ImageOps
     with Image.open(path) as im:
         rotated = im.getexif().get(0x0112, 1) in _ROTATED
         tw, th = working_resolution(*(im.size[::-1] if rotated else im.size), max_side)
         if im.format == "JPEG":  # decode at a reduced DCT scale when it is >= 2x too big
             im.draft("RGB", (th, tw) if rotated else (tw, th))
-        im = ImageOps.exif_transpose(im).convert("RGB")
-        if im.size != (tw, th):
-            im = im.resize((tw, th), Image.Resampling.LANCZOS)
-        return np.asarray(im)
+        rgb = np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
+    if rgb.shape[1::-1] != (tw, th):  # INTER_AREA: the anti-aliased downscale, as for video
+        rgb = cv2.resize(rgb, (tw, th), interpolation=cv2.INTER_AREA)
+    return rgb
 
 
 def _extract_images(info: SourceInfo, out: Path, cfg: CaptureConfig,

@@ -358,7 +358,8 @@ def extract_video(info: "C.SourceInfo", out: Path, cfg: "C.CaptureConfig",
     median = stats.pop("_median_sharpness")
     warnings = []
     decoded = stats["frames_decoded"]
-    if decoded < _TRUNCATED_BELOW * info.n_frames and not info.warnings:
+    if decoded < _TRUNCATED_BELOW * info.n_frames and not any("truncated" in w
+                                                               for w in info.warnings):
         if decoded < cfg.min_video_frames:
             raise _too_short(info.path, decoded, info.n_frames, cfg)
         warnings.append(f"'{info.path}' is truncated: only {decoded} of its {info.n_frames} "

@@ -56,6 +56,9 @@ class SfMConfig:
     refine_principal_point: bool | None = None  # None: photos yes, video no
     seed: int = 0
     num_threads: int = -1
+    # camera-path extent / median scene depth below which the "3D" is really a panorama
+    # (measured: pure rotation in 2 deg steps gave 0.06; Strecha fountain 1.5)
+    min_parallax_ratio: float = 0.1
 
 
 @dataclass
@@ -243,6 +246,25 @@ def result_from_reconstruction(rec, frames: Sequence[Path]) -> SfMResult:
                      reprojection_error=float(rec.compute_mean_reprojection_error()))
 
 
+def parallax_ratio(result: SfMResult) -> float:
+    """Extent of the camera centres / median depth of the sparse points in the views.
+
+    Known answer: cameras spread 1 m apart looking at points 2 m away -> 0.5.
+    """
+    if len(result.points) == 0:
+        return 0.0
+    centres = result.c2w[:, :3, 3]
+    extent = float(np.linalg.norm(centres.max(0) - centres.min(0)))
+    pts = result.points[:: max(1, len(result.points) // 2000)].astype(np.float64)
+    depths = []
+    for c2w in result.c2w:
+        z = (pts - c2w[:3, 3]) @ c2w[:3, 2]
+        z = z[z > 0]
+        if len(z):
+            depths.append(np.median(z))
+    return extent / max(float(np.median(depths)) if depths else 0.0, 1e-12)
+
+
 def diagnose(db: Path, n_frames: int, n_registered: int) -> ReconstructionError:
     """Say why SfM could not register the capture, from what the database holds."""
     import pycolmap
@@ -324,6 +346,13 @@ def run_sfm(frames: Sequence[Path], work_dir: Path, config: SfMConfig | None = N
     rec.write(final)
     shutil.rmtree(work_dir / "models", ignore_errors=True)
     result = result_from_reconstruction(rec, frames)
+    ratio = parallax_ratio(result)
+    if ratio < config.min_parallax_ratio:
+        raise ReconstructionError(
+            f"The camera mostly turned on the spot: it moved {ratio:.3f} times the distance to the "
+            f"scene ({result.registered} of {len(frames)} frames), too little to measure depth.",
+            "Walk sideways while filming (step around the room, not just turn), about 1 m between "
+            "the first and last view of each wall.")
     result.seconds, result.model_dir, result.n_models = seconds, final, n_models
     _log.info("sfm: %d/%d registered, %d points, %.3f px, %s", result.registered, result.total,
               len(result.points), result.reprojection_error, seconds)

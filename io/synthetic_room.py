@@ -402,13 +402,13 @@ def _shelf_parts(p: dict[str, float]) -> list[Part]:
 _STYLE = {1: (0.07, 0.55, 0.62), 2: None, 3: (0.12, 0.06, 0.9)}  # floor, wall (random), ceiling
 
 
-def _style(rng: np.random.Generator, cls: int) -> dict[str, float]:
+def _style(rng: np.random.Generator, cls: int, hue: float | None = None) -> dict[str, float]:
     fixed = _STYLE.get(cls)
     if fixed is not None:
         return {"hue": fixed[0] + rng.uniform(-0.03, 0.03), "sat": fixed[1], "val": fixed[2]}
     if cls == 2:
         return {"hue": rng.random(), "sat": rng.uniform(0.2, 0.35), "val": rng.uniform(0.78, 0.9)}
-    return {"hue": rng.random(), "sat": rng.uniform(0.45, 0.8), "val": rng.uniform(0.5, 0.8)}
+    return {"hue": rng.random() if hue is None else hue, "sat": rng.uniform(0.45, 0.8), "val": rng.uniform(0.5, 0.8)}
 
 
 def build_room(spec: RoomSpec) -> Room:
@@ -426,6 +426,7 @@ def build_room(spec: RoomSpec) -> Room:
         rng = np.random.default_rng([spec.seed, 100 + i])
         stuff.append(RoomObject(0, cls, name, np.eye(4), _mesh_from_charts([chart], rng, _style(rng, cls))))
     objects = []
+    hue0 = np.random.default_rng([spec.seed, 999]).random()
     for k, item in enumerate(spec.items, start=1):
         rng = np.random.default_rng([spec.seed, 1000 + k])
         parts = furniture_parts(item)
@@ -435,7 +436,8 @@ def build_room(spec: RoomSpec) -> Room:
                 charts += _box_charts(part.centre, part.size)
             else:
                 charts += _cyl_charts(part.centre, *part.size)
-        mesh = _mesh_from_charts(charts, rng, _style(rng, item.cls))
+        # golden-ratio hue steps keep neighbouring ids' palettes far apart
+        mesh = _mesh_from_charts(charts, rng, _style(rng, item.cls, (hue0 + 0.618034 * k) % 1.0))
         objects.append(RoomObject(k, item.cls, item.name, item.pose(), mesh, tuple(parts)))
     return Room(spec, stuff, objects)
 
