@@ -117,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace an existing project (only once the new one is complete)")
     p.add_argument("--max-frames", type=int, default=150, help="keyframe budget (default 150)")
     p.add_argument("--max-side", type=int, default=1280, help="working resolution, longest side px")
-    p.add_argument("--sfm-side", type=int, default=1024, help="longest side px used for SIFT")
+    p.add_argument("--sfm-side", type=int, default=1280, help="longest side px used for SIFT")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_ingest)
 

@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 _UNSUPPORTED_PHOTOS = (".heic", ".heif", ".dng", ".cr2", ".nef", ".arw")
+_VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi", ".3gp")  # for hints only
 _FILM_HINT = "Film a slow walk around the scene of 10-30 s, keeping it in view."
 Progress = Callable[[int, int, str], None]
 
@@ -57,7 +58,7 @@ class CaptureConfig:
     max_motion: float = 0.06  # ... and the window closes past it, so neighbours still overlap
     min_track_fraction: float = 0.6  # window also closes when fewer key features still track
     max_window_s: float = 1.0  # a window never spans more than this (slow pans)
-    max_corners: int = 200  # features tracked per keyframe
+    max_corners: int = 150  # features tracked per keyframe
     analysis_side: int = 320  # longest side of the grey copy used for selection, px
     min_video_frames: int = 10  # fewer decodable frames cannot make a 3D capture
     min_images: int = 3  # the fewest photos / keyframes SfM can do anything with
@@ -280,11 +281,13 @@ def _probe_images(folder: Path, cfg: CaptureConfig) -> SourceInfo:
     candidates = [p for p in files if p.suffix.lower() in IMAGE_EXTENSIONS]
     if not candidates:
         other = [p.name for p in files if p.suffix.lower() in _UNSUPPORTED_PHOTOS]
+        videos = [p.name for p in files if p.suffix.lower() in _VIDEO_EXTENSIONS]
         raise InputError(f"The folder '{folder}' holds no photos ("
                          + ", ".join(e.lstrip(".") for e in IMAGE_EXTENSIONS) + ")"
                          + (f"; {len(other)} file(s) such as {other[0]} are HEIC/RAW, which "
                             "cannot be read." if other else "."),
-                         "Export the photos as JPEG (or pick the video file instead).")
+                         f"Choose the video file itself ({videos[0]})." if videos else
+                         "Export the photos as JPEG, or choose a video file instead.")
     readable, bad, sizes, formats = [], [], [], set()
     for p in candidates:
         try:

@@ -183,13 +183,15 @@ class SceneData:
             raise ValueError(f"holdout_every must be 0 or >= 2, got {holdout_every}")
         n = len(self)
         test = list(range(0, n, holdout_every)) if holdout_every else []
+        held = set(test)
         self.test_indices = test
-        self.train_indices = [i for i in range(n) if i not in set(test)]
+        self.train_indices = [i for i in range(n) if i not in held]
         return self.train_indices, self.test_indices
 
 
 # ------------------------------------------------------------------------- shared helpers
 def _resolve_image(path: Path) -> Path | None:
+    path = Path(os.path.abspath(path))  # drops "..", keeps symlinks as they are
     if path.is_file():
         return path
     for suffix in IMAGE_SUFFIXES:  # appended, not replaced: "frame.0001" has no real suffix
@@ -218,15 +220,16 @@ def _image_size(path: Path) -> tuple[int, int]:
         return im.size
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+def _atomic_write(path: Path, write) -> None:
+    """Call write(temp_name) on a temp file beside ``path``, then rename it into place: an
+    interrupted save never leaves a half-written file (the temp keeps the suffix for Open3D)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        write(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    finally:
         Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ------------------------------------------------------------------------- transforms.json
@@ -279,16 +282,19 @@ def _frame_intrinsics(spec: dict, image: Path, source: Path) -> Intrinsics:
     w, h = spec.get("w"), spec.get("h")
     if w is None or h is None:
         w, h = _image_size(image)
-    w, h = float(w), float(h)
+    if "fl_x" not in spec and "camera_angle_x" not in spec:
+        raise InputError(f"{source} gives no focal length (fl_x or camera_angle_x).",
+                         "Add fl_x / fl_y (pixels) to the file.")
     try:
+        w, h = float(w), float(h)
         fx = spec["fl_x"] if "fl_x" in spec else 0.5 * w / np.tan(0.5 * spec["camera_angle_x"])
         fy = spec.get("fl_y", 0.5 * h / np.tan(0.5 * spec["camera_angle_y"])
                       if "camera_angle_y" in spec else fx)
-    except KeyError:
-        raise InputError(f"{source} gives no focal length (fl_x or camera_angle_x).",
-                         "Add fl_x / fl_y (pixels) to the file.") from None
-    dist = {k: float(spec.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")}
-    return Intrinsics(w, h, fx, fy, spec.get("cx", w / 2), spec.get("cy", h / 2), **dist)
+        dist = {k: float(spec.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")}
+        return Intrinsics(w, h, fx, fy, spec.get("cx", w / 2), spec.get("cy", h / 2), **dist)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{source} has invalid camera intrinsics ({exc}).",
+                         "Repair or re-export the file.") from None
 
 
 def _frame_c2w(frame: dict, source: Path) -> np.ndarray:
@@ -386,7 +392,7 @@ def save_transforms_json(scene: SceneData, path: str | Path) -> Path:
     if scene.points is not None and len(scene.points):
         _write_ply(folder / "sparse_pc.ply", scene.points, scene.point_colors)
         out["ply_file_path"] = "sparse_pc.ply"
-    _atomic_write_text(path, json.dumps(out, indent=2))
+    _atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(out, indent=2), "utf-8"))
     return path
 
 
@@ -397,14 +403,12 @@ def _write_ply(path: Path, points: np.ndarray, colors: np.ndarray | None) -> Non
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     if colors is not None:
         pcd.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".sparse_pc.", suffix=".ply")
-    os.close(fd)
-    try:
+
+    def write(tmp: str) -> None:
         if not o3d.io.write_point_cloud(tmp, pcd):
             raise OSError(f"Open3D could not write {tmp}")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+
+    _atomic_write(path, write)
 
 
 # ------------------------------------------------------------------------- COLMAP, LLFF
@@ -442,6 +446,8 @@ def load_colmap_model(sparse_dir: str | Path, images_dir: str | Path) -> SceneDa
                          "Re-export the model from COLMAP.") from None
     cams = {cid: _colmap_intrinsics(cam, sparse_dir) for cid, cam in rec.cameras.items()}
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    if not images:
+        raise InputError(f"{sparse_dir} has no registered images.", "Re-run SfM on the capture.")
     paths, intrs, poses, names, missing = [], [], [], [], []
     for im in images:
         path = _resolve_image(images_dir / im.name)
@@ -449,16 +455,13 @@ def load_colmap_model(sparse_dir: str | Path, images_dir: str | Path) -> SceneDa
             missing.append(im.name)
             continue
         w2c = np.vstack([im.cam_from_world().matrix(), [0.0, 0.0, 0.0, 1.0]])
-        R, t = w2c[:3, :3], w2c[:3, 3]
         c2w = np.eye(4)
-        c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ t
+        c2w[:3, :3], c2w[:3, 3] = w2c[:3, :3].T, -w2c[:3, :3].T @ w2c[:3, 3]
         paths.append(path)
         intrs.append(cams[im.camera_id])
         poses.append(c2w)
         names.append(im.name)
     _warn_missing(missing, len(images), sparse_dir)
-    if not images:
-        raise InputError(f"{sparse_dir} has no registered images.", "Re-run SfM on the capture.")
     pts = list(rec.points3D.values())
     xyz = np.array([p.xyz for p in pts], np.float32).reshape(-1, 3) if pts else None
     rgb = np.array([p.color for p in pts], np.uint8).reshape(-1, 3) if pts else None

@@ -85,4 +85,5 @@ def load_scene(project_root: Path, holdout_every: int = 8):
     scene = SceneData(image_paths=[frames_dir / n for n in names], intrinsics=intr, c2w=c2w,
                       points=xyz, point_colors=rgb, up=up, train_indices=[], test_indices=[],
                       metadata={"normalization": norm.tolist(), "stats": doc.get("stats", {})})
-    return scene.split(holdout_every=holdout_every)
+    scene.split(holdout_every=holdout_every)
+    return scene

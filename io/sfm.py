@@ -46,7 +46,7 @@ _log = logging.getLogger(__name__)
 class SfMConfig:
     """How to run SfM. Defaults chosen by `cloudstudio bench sfm` on this project's machines."""
 
-    max_image_side: int = 1024        # SIFT runs on frames downscaled to this longest side (px)
+    max_image_side: int = 1280        # SIFT runs on frames downscaled to this longest side (px)
     max_features: int = 4096          # per image
     matching: str = "auto"            # auto | sequential | exhaustive
     exhaustive_max_images: int = 120  # auto: exhaustive up to this many photos

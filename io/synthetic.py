@@ -25,6 +25,8 @@ Scene folder written by :func:`write_scene` (frame i everywhere is video frame i
     gt.json                see :func:`_gt_json` (intrinsics, "c2w" (N, 4, 4) internal convention,
                            classes, objects with world-space mesh files, the room spec)
     meshes/object_01.ply   one per object, WORLD coordinates; meshes/stuff.ply floor+walls+ceiling
+    points3D.ply           ~60k coloured ground-truth surface points back-projected from the
+                           training views' depth (transforms.json "ply_file_path")
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from cloudstudio.io.cameras import Intrinsics
-from cloudstudio.io.synthetic_room import (CLASSES, LAYOUTS, ObjectMesh, Room, RoomObject, RoomSpec,
-                                           build_room, make_room, make_room_spec, procedural_texture)
+from cloudstudio.io.synthetic_room import (CLASSES, LAYOUTS, Room, RoomObject, RoomSpec, build_room,
+                                           make_room, make_room_spec, mesh_from_trimesh)
 
 ZNEAR, ZFAR = 0.05, 50.0  # 24-bit depth: z-resolution ~ z^2 * 1.2e-6 m, 3e-5 m at 5 m
 
@@ -212,31 +214,6 @@ class Add:
     name: str = "added"
 
 
-def _mesh_for_added(mesh, seed: int, object_id: int) -> ObjectMesh:
-    """Unwelded copy of a trimesh with per-face planar UVs (metres) into one procedural texture."""
-    from cloudstudio.io.synthetic_room import PX_PER_M
-
-    tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)]  # (F, 3, 3)
-    fn = np.asarray(mesh.face_normals, np.float64)
-    axis = np.abs(fn).argmax(1)
-    keep = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # the two coordinates in the face's plane
-    lo = tri.reshape(-1, 3).min(0)
-    uvm = np.take_along_axis(tri - lo, keep[:, None, :].repeat(3, 1), 2).reshape(-1, 2)
-    size_m = max(float(uvm.max()), 0.05)
-    npx = -(-int(size_m * PX_PER_M) // 4) * 4
-    rng = np.random.default_rng([seed, 5000 + object_id])
-    tex = procedural_texture(npx, npx, rng, {"hue": rng.random(), "sat": 0.7, "val": 0.75})
-    colors = None
-    if getattr(mesh.visual, "kind", None) == "vertex":
-        vc = np.asarray(mesh.visual.vertex_colors, np.float32)[:, :3] / 255.0
-        colors = vc[np.asarray(mesh.faces)].reshape(-1, 3)
-        tex = np.full((4, 4, 3), 255, np.uint8)
-    uv = np.stack([uvm[:, 0] / size_m, 1.0 - uvm[:, 1] / size_m], 1)
-    F = len(tri)
-    return ObjectMesh(tri.reshape(-1, 3).astype(np.float32), np.repeat(fn, 3, 0).astype(np.float32),
-                      uv.astype(np.float32), np.arange(3 * F, dtype=np.int32).reshape(F, 3), tex, colors)
-
-
 def apply_edit(room: Room, edit: "Remove | Move | Add | Sequence") -> Room:
     """-> a new Room with ``edit`` (or a sequence of edits, in order) applied; ``room`` is unchanged."""
     if isinstance(edit, (list, tuple)):
@@ -253,7 +230,7 @@ def apply_edit(room: Room, edit: "Remove | Move | Add | Sequence") -> Room:
                                   for o in room.objects])
     if isinstance(edit, Add):
         new_id = max(room.object_ids(), default=0) + 1
-        mesh = _mesh_for_added(edit.mesh, room.spec.seed, new_id)
+        mesh = mesh_from_trimesh(edit.mesh, room.spec.seed, new_id)
         obj = RoomObject(new_id, int(edit.semantic_class), edit.name, np.asarray(edit.T, float), mesh)
         return room.with_objects(room.objects + [obj])
     raise TypeError(f"unknown edit {edit!r}; use Remove, Move or Add")
@@ -347,6 +324,15 @@ def _gt_json(cfg: SceneConfig, room: Room, intr: Intrinsics, c2w: np.ndarray, te
             "stuff_mesh": "meshes/stuff.ply"}
 
 
+def backproject(depth: np.ndarray, c2w: np.ndarray, intr: Intrinsics, stride: int = 1) -> np.ndarray:
+    """World points (M, 3) of the hit pixel centres on a ``stride`` grid, in row-major order."""
+    v, u = np.mgrid[stride // 2:intr.height:stride, stride // 2:intr.width:stride]
+    z = depth[v, u]
+    hit = z > 0
+    cam = np.stack([(u + 0.5 - intr.cx) / intr.fx * z, (v + 0.5 - intr.cy) / intr.fy * z, z], -1)[hit]
+    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+
 def _transforms_json(intr: Intrinsics, c2w: np.ndarray, test: list[int]) -> dict:
     from cloudstudio.io.cameras import opencv_to_opengl
 
@@ -357,7 +343,8 @@ def _transforms_json(intr: Intrinsics, c2w: np.ndarray, test: list[int]) -> dict
             "w": intr.width, "h": intr.height, "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
             "frames": [{"file_path": f, "transform_matrix": T.tolist()} for f, T in zip(files, gl)],
             "train_filenames": [f for i, f in enumerate(files) if i not in test],
-            "val_filenames": tests, "test_filenames": tests}
+            "val_filenames": tests, "test_filenames": tests, "up": [0.0, 0.0, 1.0],
+            "ply_file_path": "points3D.ply"}
 
 
 def _resolve(scene: "str | SceneConfig | RoomSpec", overrides: dict) -> SceneConfig:
@@ -407,8 +394,14 @@ def write_scene(out_dir: Path | str, scene: "str | SceneConfig | RoomSpec" = "de
                                 (cfg.width, cfg.height))
         if not video.isOpened():
             raise RuntimeError("OpenCV cannot open an mp4v VideoWriter (FFmpeg backend missing?)")
+        stride = max(1, round(math.sqrt(cfg.width * cfg.height * max(1, cfg.n_views - len(test)) / 60000)))
+        grid = (slice(stride // 2, None, stride),) * 2  # the pixels backproject() samples
+        points, colors = [], []
         try:
             for i, (rgb, depth, inst, sem) in enumerate(iter_render(room, c2w, intr)):
+                if i not in test:  # ground-truth surface samples (~60k) for initialisation / bounds
+                    points.append(backproject(depth, c2w[i], intr, stride))
+                    colors.append(rgb[grid][depth[grid] > 0])
                 bgr = np.ascontiguousarray(rgb[..., ::-1])
                 cv2.imwrite(str(tmp / "images" / f"{i:05d}.png"), bgr)
                 np.save(tmp / "depth" / f"{i:05d}.npy", depth)
@@ -424,6 +417,8 @@ def write_scene(out_dir: Path | str, scene: "str | SceneConfig | RoomSpec" = "de
         import trimesh
 
         trimesh.util.concatenate([s.world_trimesh() for s in room.stuff]).export(tmp / "meshes" / "stuff.ply")
+        if points:
+            trimesh.PointCloud(np.concatenate(points), np.concatenate(colors)).export(tmp / "points3D.ply")
         atomic_write_json(tmp / "transforms.json", _transforms_json(intr, c2w, test))
         atomic_write_json(tmp / "gt.json", _gt_json(cfg, room, intr, c2w, test))
     return SceneFiles(out, out / "transforms.json", out / "gt.json", out / "video.mp4",

@@ -251,7 +251,7 @@ def _pack(extents_px: list[tuple[int, int]], pad: int = 4) -> tuple[list[tuple[i
     return corners, W, y + row + pad
 
 
-def _mesh_from_charts(charts, rng: np.random.Generator, style: dict[str, float]) -> ObjectMesh:
+def _mesh_from_charts(charts, rng: np.random.Generator, style: dict[str, float] | None) -> ObjectMesh:
     ext = [(max(2, math.ceil(c[4][0] * PX_PER_M)), max(2, math.ceil(c[4][1] * PX_PER_M))) for c in charts]
     corners, W, H = _pack(ext)
     pos, nrm, uv, faces, base = [], [], [], [], 0
@@ -261,7 +261,7 @@ def _mesh_from_charts(charts, rng: np.random.Generator, style: dict[str, float])
         uv.append(np.stack([px / W, 1.0 - py / H], 1))  # pyrender flips rows: v = 1 - row / H
         pos.append(p), nrm.append(n), faces.append(f + base)
         base += len(p)
-    tex = procedural_texture(H, W, rng, style)
+    tex = procedural_texture(H, W, rng, style) if style else np.full((4, 4, 3), 128, np.uint8)
     cat = np.concatenate
     return ObjectMesh(cat(pos).astype(np.float32), cat(nrm).astype(np.float32),
                       cat(uv).astype(np.float32), cat(faces).astype(np.int32), tex)
@@ -344,6 +344,30 @@ def _draw_checkers(img, rng, pal, n) -> None:
                 cv2.rectangle(img, p, (p[0] + cell - 1, p[1] + cell - 1), a if (i + j) % 2 else b, -1)
 
 
+def mesh_from_trimesh(mesh, seed: int, object_id: int) -> ObjectMesh:
+    """Render mesh of a user trimesh (its own frame): unwelded, per-face planar UVs in metres into
+    one procedural texture, or its vertex colours when it has them."""
+    tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)]  # (F, 3, 3)
+    fn = np.asarray(mesh.face_normals, np.float64)
+    axis = np.abs(fn).argmax(1)
+    keep = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # the two coordinates in the face's plane
+    lo = tri.reshape(-1, 3).min(0)
+    uvm = np.take_along_axis(tri - lo, keep[:, None, :].repeat(3, 1), 2).reshape(-1, 2)
+    size_m = max(float(uvm.max()), 0.05)
+    npx = -(-int(size_m * PX_PER_M) // 4) * 4
+    rng = np.random.default_rng([seed, 5000 + object_id])
+    tex = procedural_texture(npx, npx, rng, {"hue": rng.random(), "sat": 0.7, "val": 0.75})
+    colors = None
+    if getattr(mesh.visual, "kind", None) == "vertex":
+        vc = np.asarray(mesh.visual.vertex_colors, np.float32)[:, :3] / 255.0
+        colors = vc[np.asarray(mesh.faces)].reshape(-1, 3)
+        tex = np.full((4, 4, 3), 255, np.uint8)
+    uv = np.stack([uvm[:, 0] / size_m, 1.0 - uvm[:, 1] / size_m], 1)
+    F = len(tri)
+    return ObjectMesh(tri.reshape(-1, 3).astype(np.float32), np.repeat(fn, 3, 0).astype(np.float32),
+                      uv.astype(np.float32), np.arange(3 * F, dtype=np.int32).reshape(F, 3), tex, colors)
+
+
 # ---------------------------------------------------------------- furniture (local frames)
 
 def furniture_parts(item: FurnitureItem) -> list[Part]:
@@ -411,8 +435,9 @@ def _style(rng: np.random.Generator, cls: int, hue: float | None = None) -> dict
     return {"hue": rng.random() if hue is None else hue, "sat": rng.uniform(0.45, 0.8), "val": rng.uniform(0.5, 0.8)}
 
 
-def build_room(spec: RoomSpec) -> Room:
-    """Geometry and textures of ``spec`` (deterministic: texture streams are seeded per surface)."""
+def build_room(spec: RoomSpec, textured: bool = True) -> Room:
+    """Geometry and textures of ``spec`` (deterministic: texture streams are seeded per surface).
+    ``textured=False`` skips texture synthesis (grey atlases): for geometry-only use."""
     W, D, H = spec.width, spec.depth, spec.height
     x0, y0 = -W / 2, -D / 2
     surfaces = [("floor", 1, _quad((x0, y0, 0), (W, 0, 0), (0, D, 0))),
@@ -424,7 +449,8 @@ def build_room(spec: RoomSpec) -> Room:
     stuff = []
     for i, (name, cls, chart) in enumerate(surfaces):
         rng = np.random.default_rng([spec.seed, 100 + i])
-        stuff.append(RoomObject(0, cls, name, np.eye(4), _mesh_from_charts([chart], rng, _style(rng, cls))))
+        style = _style(rng, cls) if textured else None
+        stuff.append(RoomObject(0, cls, name, np.eye(4), _mesh_from_charts([chart], rng, style)))
     objects = []
     hue0 = np.random.default_rng([spec.seed, 999]).random()
     for k, item in enumerate(spec.items, start=1):
@@ -437,7 +463,8 @@ def build_room(spec: RoomSpec) -> Room:
             else:
                 charts += _cyl_charts(part.centre, *part.size)
         # golden-ratio hue steps keep neighbouring ids' palettes far apart
-        mesh = _mesh_from_charts(charts, rng, _style(rng, item.cls, (hue0 + 0.618034 * k) % 1.0))
+        style = _style(rng, item.cls, (hue0 + 0.618034 * k) % 1.0) if textured else None
+        mesh = _mesh_from_charts(charts, rng, style)
         objects.append(RoomObject(k, item.cls, item.name, item.pose(), mesh, tuple(parts)))
     return Room(spec, stuff, objects)
 

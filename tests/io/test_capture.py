@@ -19,7 +19,7 @@ from PIL import Image
 from cloudstudio.io.capture import (CaptureConfig, extract_keyframes, natural_key, probe,
                                     working_resolution)
 from cloudstudio.io.errors import InputError, ProjectError
-from cloudstudio.io.keyframes import sharpness, thin_uniform
+from cloudstudio.io.keyframes import KeyframeSelector, sharpness, thin_uniform
 
 DATA = Path("/work/shared/data")
 W, H = 320, 240  # test video size; also the analysis size, so motions are in these pixels
@@ -102,6 +102,37 @@ def test_sharpness_prefers_sharp_over_blurred():
 
 
 # ---------------------------------------------------------------------------------- selection
+
+def _selector(**kw):
+    cfg = CaptureConfig()
+    args = dict(min_motion=cfg.min_motion, max_motion=cfg.max_motion,
+                min_track_fraction=cfg.min_track_fraction, max_window=30,
+                max_corners=cfg.max_corners)
+    return KeyframeSelector(**(args | kw))
+
+
+def test_selector_spacing_follows_motion_thresholds():
+    # 2 px/frame, diagonal 400 px: min_motion 0.02 = 8 px = 4 frames, max_motion 0.06 = 24 px
+    # = 12 frames, so consecutive keyframes are 4 to 12 frames apart.
+    sel = _selector()
+    for i, f in enumerate(sliding(80, 2.0)):
+        g = cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
+        sel.add(i, g, sharpness(g))
+    gaps = np.diff([k.index for k in sel.finish()])
+    assert len(gaps) >= 80 // 12 and gaps.min() >= 4 and gaps.max() <= 12, gaps
+    assert sel.tracking_losses == 0
+
+
+def test_selector_restarts_after_a_cut():
+    before = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in sliding(20, 2.0)]
+    other = cv2.cvtColor(collage(seed=7), cv2.COLOR_BGR2GRAY)
+    after = [np.ascontiguousarray(other[50:50 + H, 2 * i:2 * i + W]) for i in range(20)]
+    sel = _selector()
+    for i, g in enumerate(before + after):
+        sel.add(i, g, sharpness(g))
+    keys = [k.index for k in sel.finish()]
+    assert sel.tracking_losses >= 1 and 20 in keys and max(keys) > 25, keys
+
 
 def test_selection_picks_the_sharp_frames(tmp_path):
     # 2 px/frame = 0.005 diagonal (diag 400 px): a window from 0.02 to 0.06 spans ~8 frames, so
@@ -319,10 +350,12 @@ def _check_real_video(path: Path, out: Path, n_frames: int, size: tuple[int, int
     return res
 
 
+@pytest.mark.slow  # 4-5 s alone, ~10 s with the 2 cores shared
 def test_beer_h264_keyframes(tmp_path):
     _check_real_video(DATA / "beer" / "Beer.mp4", tmp_path / "f", 706, (720, 1280))
 
 
+@pytest.mark.slow
 def test_figurine_hevc_keyframes(tmp_path):
     _check_real_video(DATA / "figurine" / "my_video.mp4", tmp_path / "f", 823, (720, 720))
 
