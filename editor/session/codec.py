@@ -312,7 +312,8 @@ class SceneOffer(Message):
 
     def _check(self) -> None:
         if not 1 <= self.size_bytes <= MAX_SCENE_BYTES:
-            raise CodecError(f"SceneOffer.size_bytes {self.size_bytes} outside 1..{MAX_SCENE_BYTES}")
+            raise CodecError(f"SceneOffer.size_bytes {self.size_bytes} outside "
+                             f"1..{MAX_SCENE_BYTES}")
         if self.n_chunks != chunk_count(self.size_bytes):
             raise CodecError(f"SceneOffer: {self.size_bytes} bytes need "
                              f"{chunk_count(self.size_bytes)} chunks, not {self.n_chunks}")

@@ -270,9 +270,9 @@ class HostMachine(MachineBase):
         self._start_timer(f"hello:{ev.peer}", self.config.hello_timeout_s)
 
     def _tick(self, ev: Tick) -> None:
-        now = self.clock()
+        now, limit_ms = self.clock(), self.config.liveness_timeout_s * 1e3
         for slot in list(self.slots.values()):
-            if slot.state in LIVE and now - slot.last_seen_ms > self.config.liveness_timeout_s * 1e3:
+            if slot.state in LIVE and now - slot.last_seen_ms > limit_ms:
                 self._post(PeerSilent(slot.peer))
         if (self.leader == self.name and self._own_pose is not None
                 and now - self._own_pose_ms >= self.config.pose_keepalive_s * 1e3):

@@ -20,6 +20,7 @@ thread (the session's event loop).
 from __future__ import annotations
 
 import hashlib
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -355,23 +356,24 @@ class MachineBase:
     def __init__(self, clock: Callable[[], int], config: SessionConfig) -> None:
         self.clock, self.config = clock, config
         self._out: list[Any] = []
-        self._queue: list[Any] = []
+        self._queue: deque[Any] = deque()
         self._timers: set[str] = set()
-        self.history: list[tuple[Any, type, Any]] = []  # (old state, event type, new state)
+        # the last transitions taken, (old state, event type, new state): for logs and tests
+        self.history: deque[tuple[Any, type, Any]] = deque(maxlen=256)
 
     def handle(self, event: Any) -> list[Any]:
         """Process `event` and the internal events it causes; return the effects in order."""
         self._queue.append(event)
         while self._queue:
-            self._dispatch(self._queue.pop(0))
+            self._dispatch(self._queue.popleft())
         out, self._out = self._out, []
         return out
 
     def receive_bytes(self, peer: str, data: bytes) -> list[Any]:
         return self.handle(decode_event(peer, data))
 
-    def _dispatch(self, event: Any) -> None:  # pragma: no cover - each role defines it
-        raise NotImplementedError
+    def _dispatch(self, event: Any) -> None:
+        raise NotImplementedError  # each role routes its own events
 
     def _run(self, table: Table, state: Any, key: type, event: Any) -> Any:
         """Look up (state, key); run its actions; return the new state (None: no row)."""
@@ -385,8 +387,8 @@ class MachineBase:
             getattr(self, "_" + action)(event)
         return new_state
 
-    def _set_state(self, table: Table, event: Any, state: Any) -> None:  # pragma: no cover
-        raise NotImplementedError
+    def _set_state(self, table: Table, event: Any, state: Any) -> None:
+        raise NotImplementedError  # the host keeps one state per slot, the viewer just one
 
     def _emit(self, *effects: Any) -> None:
         self._out.extend(effects)

@@ -27,7 +27,7 @@ refusing, and has no size, ratio or count limits.
 
 from __future__ import annotations
 
-import contextlib, hashlib
+import hashlib
 import io
 import stat
 import struct
@@ -142,7 +142,7 @@ def _check_entries(infos: list[zipfile.ZipInfo], max_total_bytes: int, max_files
             raise PackageError(f"Package has two entries named {name!r}.", "Refuse this package.")
         seen.add(key)
         folders.update("/".join(key.split("/")[:k]) for k in range(1, key.count("/") + 1))
-        if False and \
+        if info.file_size > RATIO_FLOOR_BYTES and \
                 info.file_size > max_ratio * max(info.compress_size, 1):
             raise PackageError(f"Package entry {name!r} expands {info.file_size} bytes from "
                                f"{info.compress_size}: over the ratio {max_ratio:g}.",

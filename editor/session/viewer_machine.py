@@ -52,7 +52,7 @@ class ViewerState(enum.Enum):
 
 
 def _event(name: str, *fields: str) -> type:
-    """An internal event: a frozen dataclass with the given str fields (timers, guards' outcomes)."""
+    """An internal event: a frozen dataclass with these str fields (timers, guard outcomes)."""
     return dataclass(frozen=True)(type(name, (), {"__annotations__": dict.fromkeys(fields, str)}))
 
 
@@ -61,7 +61,8 @@ HostAccepted, HostRefused = _event("HostAccepted"), _event("HostRefused", "reaso
 SceneCached, SceneComplete = _event("SceneCached"), _event("SceneComplete")
 SceneCorrupt, SceneTooLarge = _event("SceneCorrupt"), _event("SceneTooLarge")
 BecameLeader, LeaderIsOther = _event("BecameLeader"), _event("LeaderIsOther")
-HostSilent, GiveUp, TooManyViolations = _event("HostSilent"), _event("GiveUp"), _event("TooManyViolations")
+HostSilent, GiveUp = _event("HostSilent"), _event("GiveUp")
+TooManyViolations = _event("TooManyViolations")
 
 V = ViewerState
 CONNECTING = (V.JOINING, V.REJOINING)

@@ -191,7 +191,8 @@ def test_decode_rejects_non_bytes():
     lambda: pose(position=(0.0, 0.0)), lambda: pose(seq=-1), lambda: pose(seq=1 << 32),
     lambda: pose(width=True), lambda: Hello(1, "x" * 65, Role.VIEWER),
     lambda: Hello(1, "a\x1b[2J", Role.VIEWER), lambda: Hello(1, "\ud800", Role.VIEWER),
-    lambda: Hello(1, "a", 3), lambda: SceneChunk(0, b""), lambda: SceneChunk(0, b"x" * (CHUNK_BYTES + 1)),
+    lambda: Hello(1, "a", 3), lambda: SceneChunk(0, b""),
+    lambda: SceneChunk(0, b"x" * (CHUNK_BYTES + 1)),
     lambda: SceneOffer(b"short", 1, 1, "x"), lambda: SceneOffer(SHA, 0, 0, "x"),
     lambda: Bye("é" * 101), lambda: Ping(1.5, 0),
 ])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
 import pytest
@@ -65,7 +66,7 @@ def cam(**kw) -> Pose:
 def make_host(policy=None, **cfg) -> tuple[HostMachine, FakeClock]:
     clock = FakeClock()
     host = HostMachine("host", BytesScene(DATA, "room"), clock,
-                       SessionConfig(**{**CFG.__dict__, **cfg}), policy or RecordingPolicy(True))
+                       dataclasses.replace(CFG, **cfg), policy or RecordingPolicy(True))
     return host, clock
 
 
@@ -80,7 +81,7 @@ def stream_viewer(host: HostMachine, conn: str, name: str) -> None:
 def make_viewer(cache=None, **cfg) -> tuple[ViewerMachine, FakeClock]:
     clock = FakeClock()
     return ViewerMachine("ana", clock, cache or RecordingCache(),
-                         SessionConfig(**{**CFG.__dict__, **cfg})), clock
+                         dataclasses.replace(CFG, **cfg)), clock
 
 
 def following_viewer(**cfg) -> tuple[ViewerMachine, FakeClock]:
