@@ -8,10 +8,13 @@ turns its silent failures into clear messages:
   full-frame pixels, so intrinsics stay at the frames' resolution); one shared self-calibrated
   camera per image-size group (a video has one group; a phone photo set may have portrait and
   landscape groups);
-- pairs: video -> sequential neighbours (`overlap`) plus loop-closure pairs between every
-  `loop_stride`-th frame (COLMAP's own loop detection needs a vocabulary-tree file that cannot be
-  downloaded here, so retrieval is replaced by this sparse all-pairs subset); small photo sets ->
-  exhaustive;
+- pairs: video -> sequential neighbours (`overlap`), then loop closure guided by poses: after a
+  first sequential-only model, frames far apart in time whose cameras are close and look the same
+  way are matched too and the model is rebuilt. COLMAP's own loop detection needs a
+  vocabulary-tree file that cannot be downloaded here; and matching every k-th frame against all
+  others (tried first) folded the beer capture, whose can and floor tiles look alike from
+  several sides, into a trajectory with three 10-unit jumps — appearance alone proposes false
+  loops there, poses do not. Small photo sets -> exhaustive;
 - mapping: incremental, largest model kept; the principal point is refined for photo sets
   (measured: Strecha fountain-P11 rotation error 0.49 deg -> 0.06 deg) but not for video, whose
   forward motion makes it poorly constrained.
@@ -51,7 +54,10 @@ class SfMConfig:
     matching: str = "auto"            # auto | sequential | exhaustive
     exhaustive_max_images: int = 120  # auto: exhaustive up to this many photos
     overlap: int = 8                  # sequential neighbours matched per frame
-    loop_stride: int = 6              # loop closure: all pairs among every loop_stride-th frame
+    loop_closure: bool = True         # video: pose-guided loop pairs + a second mapping pass
+    loop_max_angle_deg: float = 30.0  # loop pair: viewing directions within this angle ...
+    loop_max_distance: float = 0.3    # ... and centres closer than this x median scene depth
+    loop_per_frame: int = 3           # at most this many loop partners per frame
     camera_model: str = "auto"        # auto | SIMPLE_RADIAL | RADIAL | OPENCV | PINHOLE ...
     refine_principal_point: bool | None = None  # None: photos yes, video no
     seed: int = 0
@@ -138,33 +144,45 @@ def extract(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
                 progress(done, len(frames), "features")
 
 
-def pair_list(n: int, overlap: int, loop_stride: int) -> list[tuple[int, int]]:
-    """Frame-index pairs for a video: i with i+1..i+overlap, plus all pairs of every
-    loop_stride-th frame (loop closure). Sorted, unique, i < j.
+def pair_list(n: int, overlap: int) -> list[tuple[int, int]]:
+    """Frame-index pairs for a video: i with i+1..i+overlap. Sorted, i < j.
 
-    Known answer: n=5, overlap=1, loop_stride=2 -> (0,1) (1,2) (2,3) (3,4) + (0,2) (0,4) (2,4).
+    Known answer: n=4, overlap=2 -> (0,1) (0,2) (1,2) (1,3) (2,3).
     """
-    pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + overlap + 1))}
-    if loop_stride > 0:
-        anchors = list(range(0, n, loop_stride))
-        pairs |= {(a, b) for k, a in enumerate(anchors) for b in anchors[k + 1:]}
+    return [(i, j) for i in range(n) for j in range(i + 1, min(n, i + overlap + 1))]
+
+
+def loop_pairs(c2w: np.ndarray, index: Sequence[int], points: np.ndarray, config: SfMConfig
+               ) -> list[tuple[int, int]]:
+    """Loop-closure candidates from a first model: frames more than `overlap` apart in time whose
+    camera centres lie within loop_max_distance x median depth and whose viewing directions differ
+    by less than loop_max_angle_deg; the `loop_per_frame` closest per frame.
+
+    Args: c2w (N,4,4) of registered frames; index (N,) their frame indices; points (M,3).
+    """
+    n = len(c2w)
+    if n < 2:
+        return []
+    centres, views = c2w[:, :3, 3], c2w[:, :3, 2]
+    depth = _median_depth(c2w, points)
+    dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    cos = np.clip(views @ views.T, -1.0, 1.0)
+    gap = np.abs(np.subtract.outer(np.asarray(index), np.asarray(index)))
+    ok = (gap > config.overlap) & (dist < config.loop_max_distance * depth) \
+        & (cos > np.cos(np.radians(config.loop_max_angle_deg)))
+    pairs: set[tuple[int, int]] = set()
+    for i in range(n):
+        for j in [j for j in np.argsort(dist[i]) if ok[i, j]][: config.loop_per_frame]:
+            a, b = sorted((int(index[i]), int(index[j])))
+            pairs.add((a, b))
     return sorted(pairs)
 
 
-def match(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
-          progress: Progress | None = None, chunk: int = 60) -> None:
-    """Match and geometrically verify the chosen pairs (see pair_list / exhaustive)."""
+def _match_pairs(db: Path, frames: Sequence[Path], pairs: list[tuple[int, int]], config: SfMConfig,
+                 progress: Progress | None, chunk: int = 60) -> None:
     import pycolmap
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = config.num_threads
-    mode = config.matching
-    if mode == "auto":
-        mode = "exhaustive" if kind == "images" and len(frames) <= config.exhaustive_max_images else "sequential"
-    n = len(frames)
-    if mode == "exhaustive":
-        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    else:
-        pairs = pair_list(n, config.overlap, config.loop_stride)
     names = [p.name for p in frames]
     list_path = db.with_name("pairs.txt")
     for start in range(0, len(pairs), chunk):
@@ -175,6 +193,22 @@ def match(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
         pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
         if progress:
             progress(min(start + chunk, len(pairs)), len(pairs), "matching")
+
+
+def match(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
+          progress: Progress | None = None) -> str:
+    """Match and geometrically verify the first pairs; returns the mode used
+    ("exhaustive" or "sequential")."""
+    mode = config.matching
+    if mode == "auto":
+        mode = "exhaustive" if kind == "images" and len(frames) <= config.exhaustive_max_images else "sequential"
+    n = len(frames)
+    if mode == "exhaustive":
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    else:
+        pairs = pair_list(n, config.overlap)
+    _match_pairs(db, frames, pairs, config, progress)
+    return mode
 
 
 def map_cameras(db: Path, frames: Sequence[Path], out_dir: Path, config: SfMConfig, kind: str,
@@ -246,6 +280,18 @@ def result_from_reconstruction(rec, frames: Sequence[Path]) -> SfMResult:
                      reprojection_error=float(rec.compute_mean_reprojection_error()))
 
 
+def _median_depth(c2w: np.ndarray, points: np.ndarray) -> float:
+    """Median over views of the median depth (along +z) of the points in front of each camera."""
+    pts = np.asarray(points, np.float64)[:: max(1, len(points) // 2000)]
+    depths = []
+    for m in c2w:
+        z = (pts - m[:3, 3]) @ m[:3, 2]
+        z = z[z > 0]
+        if len(z):
+            depths.append(np.median(z))
+    return float(np.median(depths)) if depths else 0.0
+
+
 def parallax_ratio(result: SfMResult) -> float:
     """Extent of the camera centres / median depth of the sparse points in the views.
 
@@ -255,14 +301,7 @@ def parallax_ratio(result: SfMResult) -> float:
         return 0.0
     centres = result.c2w[:, :3, 3]
     extent = float(np.linalg.norm(centres.max(0) - centres.min(0)))
-    pts = result.points[:: max(1, len(result.points) // 2000)].astype(np.float64)
-    depths = []
-    for c2w in result.c2w:
-        z = (pts - c2w[:3, 3]) @ c2w[:3, 2]
-        z = z[z > 0]
-        if len(z):
-            depths.append(np.median(z))
-    return extent / max(float(np.median(depths)) if depths else 0.0, 1e-12)
+    return extent / max(_median_depth(result.c2w, result.points), 1e-12)
 
 
 def diagnose(db: Path, n_frames: int, n_registered: int) -> ReconstructionError:
@@ -301,6 +340,24 @@ def diagnose(db: Path, n_frames: int, n_registered: int) -> ReconstructionError:
         "Film one continuous slow walk with lots of overlap, and avoid mirrors and moving people.")
 
 
+def _close_loops(db, frames, work_dir, config, kind, rec, n_models, seconds, stage_progress, cancel):
+    """Second pass: match pose-guided loop pairs of the first model and map again; keeps the new
+    model only if it registers at least as many frames."""
+    first = result_from_reconstruction(rec, frames)
+    order = {p.name: i for i, p in enumerate(frames)}
+    pairs = loop_pairs(first.c2w, [order[n] for n in first.names], first.points, config)
+    seconds["loop_pairs"] = float(len(pairs))
+    if not pairs:
+        return rec, n_models
+    t0 = time.perf_counter()
+    _match_pairs(db, frames, pairs, config, stage_progress("matching"))
+    rec2, n2 = map_cameras(db, frames, work_dir / "models2", config, kind, stage_progress("mapping"), cancel)
+    seconds["loop_closure"] = time.perf_counter() - t0
+    if rec2 is not None and rec2.num_reg_images() >= rec.num_reg_images():
+        return rec2, n2
+    return rec, n_models
+
+
 def run_sfm(frames: Sequence[Path], work_dir: Path, config: SfMConfig | None = None,
             kind: str = "video", progress: Callable[[str, int, int], None] | None = None,
             cancel=None) -> SfMResult:
@@ -331,7 +388,7 @@ def run_sfm(frames: Sequence[Path], work_dir: Path, config: SfMConfig | None = N
     extract(db, frames, config, kind, stage_progress("features"))
     seconds["features"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    match(db, frames, config, kind, stage_progress("matching"))
+    mode = match(db, frames, config, kind, stage_progress("matching"))
     seconds["matching"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     rec, n_models = map_cameras(db, frames, work_dir / "models", config, kind, stage_progress("mapping"), cancel)
@@ -339,12 +396,16 @@ def run_sfm(frames: Sequence[Path], work_dir: Path, config: SfMConfig | None = N
     n_reg = rec.num_reg_images() if rec is not None else 0
     if rec is None or n_reg < 3:
         raise diagnose(db, len(frames), n_reg)
+    if mode == "sequential" and config.loop_closure:
+        rec, n_models = _close_loops(db, frames, work_dir, config, kind, rec, n_models, seconds,
+                                     stage_progress, cancel)
     final = work_dir / "sparse" / "0"
     if final.exists():
         shutil.rmtree(final)
     final.mkdir(parents=True)
     rec.write(final)
     shutil.rmtree(work_dir / "models", ignore_errors=True)
+    shutil.rmtree(work_dir / "models2", ignore_errors=True)
     result = result_from_reconstruction(rec, frames)
     ratio = parallax_ratio(result)
     if ratio < config.min_parallax_ratio:

@@ -230,7 +230,7 @@ def apply_edit(room: Room, edit: "Remove | Move | Add | Sequence") -> Room:
                                   for o in room.objects])
     if isinstance(edit, Add):
         new_id = max(room.object_ids(), default=0) + 1
-        mesh = mesh_from_trimesh(edit.mesh, room.spec.seed, new_id)
+        mesh = mesh_from_trimesh(edit.mesh, room.spec.seed, new_id, room.spec.texels_per_m)
         obj = RoomObject(new_id, int(edit.semantic_class), edit.name, np.asarray(edit.T, float), mesh)
         return room.with_objects(room.objects + [obj])
     raise TypeError(f"unknown edit {edit!r}; use Remove, Move or Add")
@@ -350,8 +350,8 @@ def _transforms_json(intr: Intrinsics, c2w: np.ndarray, test: list[int]) -> dict
 def _resolve(scene: "str | SceneConfig | RoomSpec", overrides: dict) -> SceneConfig:
     if isinstance(scene, str):
         cfg = named_scene(scene)
-    elif isinstance(scene, RoomSpec):
-        cfg = SceneConfig(f"room-{scene.layout}-{scene.seed}", scene.layout, scene.seed, spec=scene)
+    elif isinstance(scene, RoomSpec):  # the capture of the matching "room-<layout>-<seed>"
+        cfg = replace(named_scene(f"room-{scene.layout}-{scene.seed}"), spec=scene)
     else:
         cfg = scene
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})

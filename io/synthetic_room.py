@@ -7,7 +7,7 @@ centre of its footprint, local +y = its front); ``RoomObject.pose`` (4, 4) maps 
 Stuff (floor, 4 walls, ceiling) has instance id 0 and its own semantic class.
 
 Textures: each object has one texture atlas in which every face (box side, cylinder side, cap)
-owns a private rectangle at a fixed density (``PX_PER_M`` texels per metre), so no pattern repeats
+owns a private rectangle at a fixed density (``RoomSpec.texels_per_m``), so no pattern repeats
 anywhere in the room (repeats would give SfM false matches) and feature density is the same on
 every surface. Content is multi-octave value noise plus random blobs, strokes and checker patches
 drawn with OpenCV -- written here because no library makes SIFT-rich, seedable, tile-free
@@ -88,6 +88,7 @@ class RoomSpec:
     seed: int
     layout: str = "living"
     items: list[FurnitureItem] = field(default_factory=list)
+    texels_per_m: float = PX_PER_M  # texture density; lower it only for fast tests
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -251,17 +252,18 @@ def _pack(extents_px: list[tuple[int, int]], pad: int = 4) -> tuple[list[tuple[i
     return corners, W, y + row + pad
 
 
-def _mesh_from_charts(charts, rng: np.random.Generator, style: dict[str, float] | None) -> ObjectMesh:
-    ext = [(max(2, math.ceil(c[4][0] * PX_PER_M)), max(2, math.ceil(c[4][1] * PX_PER_M))) for c in charts]
+def _mesh_from_charts(charts, rng: np.random.Generator, style: dict[str, float] | None,
+                      ppm: float) -> ObjectMesh:
+    ext = [(max(2, math.ceil(c[4][0] * ppm)), max(2, math.ceil(c[4][1] * ppm))) for c in charts]
     corners, W, H = _pack(ext)
     pos, nrm, uv, faces, base = [], [], [], [], 0
     for (p, n, uvm, f, _), (ox, oy) in zip(charts, corners):
-        px = ox + uvm[:, 0] * PX_PER_M
-        py = oy + uvm[:, 1] * PX_PER_M
+        px = ox + uvm[:, 0] * ppm
+        py = oy + uvm[:, 1] * ppm
         uv.append(np.stack([px / W, 1.0 - py / H], 1))  # pyrender flips rows: v = 1 - row / H
         pos.append(p), nrm.append(n), faces.append(f + base)
         base += len(p)
-    tex = procedural_texture(H, W, rng, style) if style else np.full((4, 4, 3), 128, np.uint8)
+    tex = procedural_texture(H, W, rng, style, ppm) if style else np.full((4, 4, 3), 128, np.uint8)
     cat = np.concatenate
     return ObjectMesh(cat(pos).astype(np.float32), cat(nrm).astype(np.float32),
                       cat(uv).astype(np.float32), cat(faces).astype(np.int32), tex)
@@ -276,15 +278,16 @@ def _palette(rng: np.random.Generator, hue: float, sat: float, val: float) -> np
     return np.array([colorsys.hsv_to_rgb(h % 1.0, min(s, 1), min(v, 1)) for h, s, v in hsv]) * 255
 
 
-def procedural_texture(h: int, w: int, rng: np.random.Generator, style: dict[str, float]) -> np.ndarray:
-    """(h, w, 3) uint8 SIFT-rich texture at PX_PER_M; ``style``: hue, sat, val, density (blobs per
-    m^2 relative to 1.0)."""
+def procedural_texture(h: int, w: int, rng: np.random.Generator, style: dict[str, float],
+                       ppm: float = PX_PER_M) -> np.ndarray:
+    """(h, w, 3) uint8 SIFT-rich texture at ``ppm`` texels per metre (feature sizes are in metres);
+    ``style``: hue, sat, val, density (blobs per m^2 relative to 1.0)."""
     import cv2
 
     pal = _palette(rng, style["hue"], style["sat"], style["val"])
 
     def noise(cell_m: float) -> np.ndarray:
-        c = max(cell_m * PX_PER_M, 2.0)
+        c = max(cell_m * ppm, 2.0)
         g = rng.random((int(h / c) + 2, int(w / c) + 2), dtype=np.float32)
         return cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
 
@@ -293,11 +296,11 @@ def procedural_texture(h: int, w: int, rng: np.random.Generator, style: dict[str
     pal32 = pal.astype(np.float32)
     img = (pal32[0] + (pal32[1] - pal32[0]) * mix) * bright[..., None]
     img = np.clip(img, 0, 255, out=img).astype(np.uint8)
-    area = h * w / PX_PER_M**2
+    area = h * w / ppm**2
     d = style.get("density", 1.0)
-    _draw_blobs(img, rng, pal, int(area * 160 * d) + 3)
-    _draw_strokes(img, rng, pal, int(area * 30 * d) + 1)
-    _draw_checkers(img, rng, pal, int(area * 3 * d) + 1)
+    _draw_blobs(img, rng, pal, int(area * 160 * d) + 3, ppm)
+    _draw_strokes(img, rng, pal, int(area * 30 * d) + 1, ppm)
+    _draw_checkers(img, rng, pal, int(area * 3 * d) + 1, ppm)
     return img
 
 
@@ -306,12 +309,12 @@ def _colours(rng: np.random.Generator, pal: np.ndarray, n: int) -> list[tuple[in
     return [tuple(v) for v in np.clip(c, 0, 255).astype(int).tolist()]
 
 
-def _draw_blobs(img, rng, pal, n) -> None:
+def _draw_blobs(img, rng, pal, n, ppm) -> None:
     import cv2
 
     h, w = img.shape[:2]
     xy = rng.random((n, 2)) * [w, h]
-    axes = np.exp(rng.uniform(np.log(0.005), np.log(0.05), (n, 2))) * PX_PER_M
+    axes = np.exp(rng.uniform(np.log(0.005), np.log(0.05), (n, 2))) * ppm
     ang = rng.uniform(0, 180, n)
     cols = _colours(rng, pal, n)
     xy, axes = xy.astype(int).tolist(), np.maximum(axes, 1).astype(int).tolist()
@@ -319,23 +322,23 @@ def _draw_blobs(img, rng, pal, n) -> None:
         cv2.ellipse(img, xy[i], axes[i], float(ang[i]), 0, 360, cols[i], -1, cv2.LINE_AA)
 
 
-def _draw_strokes(img, rng, pal, n) -> None:
+def _draw_strokes(img, rng, pal, n, ppm) -> None:
     import cv2
 
     h, w = img.shape[:2]
     for _ in range(n):
-        steps = rng.normal(0, 0.04 * PX_PER_M, (int(rng.integers(3, 7)), 2))
+        steps = rng.normal(0, 0.04 * ppm, (int(rng.integers(3, 7)), 2))
         pts = (rng.random(2) * [w, h] + np.cumsum(steps, 0)).astype(np.int32)
-        thick = max(1, int(rng.uniform(0.003, 0.012) * PX_PER_M))
+        thick = max(1, int(rng.uniform(0.003, 0.012) * ppm))
         cv2.polylines(img, [pts], False, _colours(rng, pal, 1)[0], thick, cv2.LINE_AA)
 
 
-def _draw_checkers(img, rng, pal, n) -> None:
+def _draw_checkers(img, rng, pal, n, ppm) -> None:
     import cv2
 
     h, w = img.shape[:2]
     for _ in range(n):
-        k, cell = int(rng.integers(3, 6)), max(2, int(rng.uniform(0.015, 0.04) * PX_PER_M))
+        k, cell = int(rng.integers(3, 6)), max(2, int(rng.uniform(0.015, 0.04) * ppm))
         x0, y0 = int(rng.integers(0, max(1, w - k * cell))), int(rng.integers(0, max(1, h - k * cell)))
         a, b = _colours(rng, pal[4:5], 1)[0], _colours(rng, pal[5:], 1)[0]
         for i in range(k):
@@ -344,7 +347,7 @@ def _draw_checkers(img, rng, pal, n) -> None:
                 cv2.rectangle(img, p, (p[0] + cell - 1, p[1] + cell - 1), a if (i + j) % 2 else b, -1)
 
 
-def mesh_from_trimesh(mesh, seed: int, object_id: int) -> ObjectMesh:
+def mesh_from_trimesh(mesh, seed: int, object_id: int, ppm: float = PX_PER_M) -> ObjectMesh:
     """Render mesh of a user trimesh (its own frame): unwelded, per-face planar UVs in metres into
     one procedural texture, or its vertex colours when it has them."""
     tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)]  # (F, 3, 3)
@@ -354,9 +357,9 @@ def mesh_from_trimesh(mesh, seed: int, object_id: int) -> ObjectMesh:
     lo = tri.reshape(-1, 3).min(0)
     uvm = np.take_along_axis(tri - lo, keep[:, None, :].repeat(3, 1), 2).reshape(-1, 2)
     size_m = max(float(uvm.max()), 0.05)
-    npx = -(-int(size_m * PX_PER_M) // 4) * 4
+    npx = -(-int(size_m * ppm) // 4) * 4
     rng = np.random.default_rng([seed, 5000 + object_id])
-    tex = procedural_texture(npx, npx, rng, {"hue": rng.random(), "sat": 0.7, "val": 0.75})
+    tex = procedural_texture(npx, npx, rng, {"hue": rng.random(), "sat": 0.7, "val": 0.75}, ppm)
     colors = None
     if getattr(mesh.visual, "kind", None) == "vertex":
         vc = np.asarray(mesh.visual.vertex_colors, np.float32)[:, :3] / 255.0
@@ -450,7 +453,7 @@ def build_room(spec: RoomSpec, textured: bool = True) -> Room:
     for i, (name, cls, chart) in enumerate(surfaces):
         rng = np.random.default_rng([spec.seed, 100 + i])
         style = _style(rng, cls) if textured else None
-        stuff.append(RoomObject(0, cls, name, np.eye(4), _mesh_from_charts([chart], rng, style)))
+        stuff.append(RoomObject(0, cls, name, np.eye(4), _mesh_from_charts([chart], rng, style, spec.texels_per_m)))
     objects = []
     hue0 = np.random.default_rng([spec.seed, 999]).random()
     for k, item in enumerate(spec.items, start=1):
@@ -464,7 +467,7 @@ def build_room(spec: RoomSpec, textured: bool = True) -> Room:
                 charts += _cyl_charts(part.centre, *part.size)
         # golden-ratio hue steps keep neighbouring ids' palettes far apart
         style = _style(rng, item.cls, (hue0 + 0.618034 * k) % 1.0) if textured else None
-        mesh = _mesh_from_charts(charts, rng, style)
+        mesh = _mesh_from_charts(charts, rng, style, spec.texels_per_m)
         objects.append(RoomObject(k, item.cls, item.name, item.pose(), mesh, tuple(parts)))
     return Room(spec, stuff, objects)
 
@@ -556,6 +559,6 @@ def make_room_spec(seed: int, layout: str = "living") -> RoomSpec:
     return RoomSpec(float(W), float(D), float(H), int(seed), layout, items)
 
 
-def make_room(seed: int, layout: str = "living") -> Room:
+def make_room(seed: int, layout: str = "living", texels_per_m: float = PX_PER_M) -> Room:
     """Build the room of ``make_room_spec(seed, layout)`` (geometry + textures)."""
-    return build_room(make_room_spec(seed, layout))
+    return build_room(replace(make_room_spec(seed, layout), texels_per_m=texels_per_m))

@@ -16,10 +16,32 @@ FOUNTAIN = DATA / "strecha" / "fountain-P11"
 
 
 def test_pair_list_known_answer() -> None:
-    # n=5, overlap=1: neighbours (0,1)(1,2)(2,3)(3,4); loop_stride=2: anchors 0,2,4 -> (0,2)(0,4)(2,4)
-    assert pair_list(5, 1, 2) == [(0, 1), (0, 2), (0, 4), (1, 2), (2, 3), (2, 4), (3, 4)]
-    assert pair_list(4, 10, 0) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
-    assert pair_list(1, 3, 2) == []
+    # n=4, overlap=2: each frame with its next two -> (0,1)(0,2)(1,2)(1,3)(2,3)
+    assert pair_list(4, 2) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3)]
+    assert pair_list(4, 10) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    assert pair_list(1, 3) == []
+
+
+def test_loop_pairs_only_link_true_revisits() -> None:
+    # A circle of 12 cameras (radius 1 m) looking outward at points 2 m further out: frame 11 comes
+    # back beside frame 0 (30 deg apart, centres 0.52 m) -> with overlap 2 the revisit pair (0, 11)
+    # is far apart in time (gap 11) but close in pose; the opposite frames 0 and 6 are never paired.
+    from cloudstudio.io.sfm import loop_pairs
+    c2w = []
+    for k in range(12):
+        a = 2 * np.pi * k / 12
+        m = np.eye(4)
+        z = np.array([np.cos(a), np.sin(a), 0.0])
+        y = np.array([0.0, 0.0, -1.0])
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = np.cross(y, z), y, z, z
+        c2w.append(m)
+    c2w = np.array(c2w)
+    pts = np.array([3 * m[:3, 2] for m in c2w])
+    # camera 0 sees the points of frames 0, +-1, +-2 at depths 2, 3cos30-1 = 1.60, 3cos60-1 = 0.5:
+    # median 1.60 m; limit 0.4 x 1.60 = 0.64 m admits neighbours (2 sin 15 = 0.52 m), not 1.0 m ones
+    pairs = loop_pairs(c2w, list(range(12)), pts,
+                       SfMConfig(overlap=2, loop_max_angle_deg=31, loop_max_distance=0.4))
+    assert pairs == [(0, 11)]
 
 
 def _downscaled(src: Path, dst: Path, side: int) -> list[Path]:

@@ -1,7 +1,8 @@
 """Ground-truth rooms: geometry known answers, exact labels, edits, determinism, scene folders.
 
-Renders at tiny sizes (80x60 .. 320x240). The living room of seed 0 is the demo room; it is built
-once per module (textures take ~2 s).
+Renders at tiny sizes (80x60 .. 320x240). The living room of seed 0 is the demo room; tests build
+it once per module with coarse textures (100 texels/m instead of 320: 10x less to synthesise and
+upload, same geometry); only the texture-richness test uses the real density.
 """
 
 from __future__ import annotations
@@ -21,9 +22,12 @@ from cloudstudio.io.synthetic_room import (CLASSES, LAYOUTS, Part, furniture_par
                                            make_room_spec)
 
 
+FAST_TEXELS = 100.0
+
+
 @pytest.fixture(scope="module")
 def room():
-    return make_room(0, "living")
+    return make_room(0, "living", texels_per_m=FAST_TEXELS)
 
 
 def _pose(eye, R) -> np.ndarray:
@@ -258,9 +262,10 @@ def test_add_inserts_a_mesh(room):
 
 # ---------------------------------------------------------------- texture richness
 
-def test_demo_frame_has_rich_sift_features(room):
+def test_demo_frame_has_rich_sift_features():
     import cv2
 
+    room = make_room(0, named_scene("demo").layout)  # the demo's own texture density
     intr = default_intrinsics(320, 240)
     c2w = camera_path(room, 90, named_scene("demo").path, seed=0)[[0, 45]]
     v = render_views(room, c2w, intr)
@@ -271,11 +276,17 @@ def test_demo_frame_has_rich_sift_features(room):
 
 # ---------------------------------------------------------------- scene folders
 
+def _fast(layout: str, seed: int):
+    from dataclasses import replace
+
+    return replace(make_room_spec(seed, layout), texels_per_m=FAST_TEXELS)
+
+
 @pytest.fixture(scope="module")
 def scene_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "scene"
     calls = []
-    files = write_scene(out, "room-table_top-3", n_views=6, width=64, height=48, holdout_every=3,
+    files = write_scene(out, _fast("table_top", 3), n_views=6, width=64, height=48, holdout_every=3,
                         progress=lambda d, t: calls.append((d, t)))
     assert calls == [(i, 6) for i in range(1, 7)]
     return files
@@ -322,15 +333,15 @@ def test_transforms_json_matches_gt(scene_dir):
 
 def test_write_scene_is_deterministic_and_seed_dependent(scene_dir, tmp_path):
     # the path depends on n_views (one loop), so "again" repeats the fixture's exact arguments
-    again = write_scene(tmp_path / "again", "room-table_top-3", n_views=6, width=64, height=48, holdout_every=3)
-    other = write_scene(tmp_path / "other", "room-table_top-4", n_views=6, width=64, height=48, holdout_every=3)
+    again = write_scene(tmp_path / "again", _fast("table_top", 3), n_views=6, width=64, height=48, holdout_every=3)
+    other = write_scene(tmp_path / "other", _fast("table_top", 4), n_views=6, width=64, height=48, holdout_every=3)
     for i in range(2):
         assert again.images[i].read_bytes() == scene_dir.images[i].read_bytes()
         assert other.images[i].read_bytes() != scene_dir.images[i].read_bytes()
     from cloudstudio.io.errors import InputError
 
     with pytest.raises(InputError, match="not an empty folder"):
-        write_scene(tmp_path / "again", "room-table_top-3", n_views=2, width=64, height=48)
+        write_scene(tmp_path / "again", _fast("table_top", 3), n_views=2, width=64, height=48)
 
 
 def test_named_scenes():
