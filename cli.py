@@ -93,6 +93,21 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import(args: argparse.Namespace) -> int:
+    from cloudstudio.io.importer import import_dataset
+    out = import_dataset(Path(args.source), Path(args.out), Path(args.images) if args.images else None,
+                         overwrite=args.overwrite)
+    print(f"Imported {args.source} into the project {out}")
+    return 0
+
+
+def _cmd_cameras(args: argparse.Namespace) -> int:
+    from cloudstudio.io.importer import export_cameras
+    dest = export_cameras(Path(args.project), Path(args.out), args.format)
+    print(f"Wrote the cameras of {args.project} to {dest}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "sfm":
         from cloudstudio.bench.sfm import main as bench_sfm
@@ -120,6 +135,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sfm-side", type=int, default=1280, help="longest side px used for SIFT")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_ingest)
+
+    p = sub.add_parser("import", help="project from a transforms.json, COLMAP model or LLFF poses",
+                       description="Make a project from posed images another tool produced "
+                       "(nerfstudio / instant-ngp transforms.json, a COLMAP sparse model folder, or "
+                       "LLFF poses_bounds.npy). No SfM is run.")
+    p.add_argument("source", help="transforms.json (or its folder), COLMAP sparse/0 folder, poses_bounds.npy")
+    p.add_argument("-o", "--out", required=True, help="project folder to create")
+    p.add_argument("--images", help="image folder for COLMAP/LLFF (default: the usual place beside it)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing project")
+    p.set_defaults(func=_cmd_import)
+
+    p = sub.add_parser("cameras", help="export a project's cameras (transforms.json or COLMAP)")
+    p.add_argument("project", help="project folder")
+    p.add_argument("-o", "--out", required=True, help="transforms.json path, or a new folder for COLMAP")
+    p.add_argument("--format", choices=("transforms", "colmap"), default="transforms")
+    p.set_defaults(func=_cmd_cameras)
 
     p = sub.add_parser("demo", help="build the built-in demo room and ingest it (no input needed)")
     p.add_argument("--out", default="cloudstudio-demo", help="folder for the demo (default ./cloudstudio-demo)")

@@ -53,7 +53,7 @@ class SfMConfig:
     max_features: int = 4096          # per image
     matching: str = "auto"            # auto | sequential | exhaustive
     exhaustive_max_images: int = 120  # auto: exhaustive up to this many photos
-    overlap: int = 8                  # sequential neighbours matched per frame
+    overlap: int = 10                 # sequential neighbours matched per frame
     loop_closure: bool = True         # video: pose-guided loop pairs + a second mapping pass
     loop_max_angle_deg: float = 30.0  # loop pair: viewing directions within this angle ...
     loop_max_distance: float = 0.3    # ... and centres closer than this x median scene depth

@@ -44,6 +44,11 @@ from cloudstudio.io.cameras import Intrinsics
 from cloudstudio.io.synthetic_room import (CLASSES, LAYOUTS, Room, RoomObject, RoomSpec, build_room,
                                            make_room, make_room_spec, mesh_from_trimesh)
 
+__all__ = ["CLASSES", "LAYOUTS", "Room", "RoomSpec", "make_room", "make_room_spec", "build_room",
+           "default_intrinsics", "look_at", "camera_path", "RenderedViews", "iter_render", "render_views",
+           "Remove", "Move", "Add", "apply_edit", "render_edited", "backproject", "SceneConfig", "SceneFiles",
+           "named_scene", "room_from_gt", "write_scene"]
+
 ZNEAR, ZFAR = 0.05, 50.0  # 24-bit depth: z-resolution ~ z^2 * 1.2e-6 m, 3e-5 m at 5 m
 
 
@@ -278,9 +283,10 @@ class SceneFiles:
 
 
 def named_scene(name: str) -> SceneConfig:
-    """"demo" (living room, 90 views, 640x480, walk, every 10th held out), "bench-room" (living,
-    seed 1, 100 views, 320x240, every 5th held out) or "room-<layout>-<seed>" (60 views, 320x240,
-    walk for living/bedroom/empty, else orbit, every 8th held out)."""
+    """Capture settings of a named scene: "demo" (living room seed 0, 90 views, 640x480, walk,
+    every 10th held out), "bench-room" (living seed 1, 100 views, 320x240, walk, every 5th held
+    out) or "room-<layout>-<seed>" (60 views, 320x240, walk for living/bedroom/empty, orbit for
+    the object-centred layouts, every 8th held out)."""
     from cloudstudio.io.errors import InputError
 
     if name == "demo":
@@ -290,7 +296,8 @@ def named_scene(name: str) -> SceneConfig:
     m = re.fullmatch(r"room-([a-z_]+)-(\d+)", name)
     if m and m.group(1) in LAYOUTS:
         lay = m.group(1)
-        return SceneConfig(name, lay, int(m.group(2)), path="walk" if lay in ("living", "bedroom", "empty") else "orbit")
+        kind = "walk" if lay in ("living", "bedroom", "empty") else "orbit"
+        return SceneConfig(name, lay, int(m.group(2)), path=kind)
     raise InputError(f"Unknown synthetic scene '{name}'.",
                      f"Use demo, bench-room or room-<layout>-<seed> with layout one of {', '.join(LAYOUTS)}.")
 
@@ -357,19 +364,55 @@ def _resolve(scene: "str | SceneConfig | RoomSpec", overrides: dict) -> SceneCon
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
+def _write_frames(tmp: Path, room: Room, c2w: np.ndarray, intr: Intrinsics, cfg: SceneConfig,
+                  test: list[int], progress: Callable[[int, int], None] | None) -> None:
+    """Render and write images/ depth/ instance/ semantic/ video.mp4 and points3D.ply into ``tmp``."""
+    import cv2
+    import trimesh
+
+    for sub in ("images", "depth", "instance", "semantic"):
+        (tmp / sub).mkdir()
+    video = cv2.VideoWriter(str(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), cfg.fps,
+                            (intr.width, intr.height))
+    if not video.isOpened():
+        raise RuntimeError("OpenCV cannot open an mp4v VideoWriter (FFmpeg backend missing?)")
+    n_train = max(1, len(c2w) - len(test))
+    stride = max(1, round(math.sqrt(intr.width * intr.height * n_train / 60000)))  # ~60k points
+    grid = (slice(stride // 2, None, stride),) * 2  # the pixels backproject() samples
+    points, colors = [], []
+    try:
+        for i, (rgb, depth, inst, sem) in enumerate(iter_render(room, c2w, intr)):
+            if i not in test:  # ground-truth surface samples for initialisation / bounds
+                points.append(backproject(depth, c2w[i], intr, stride))
+                colors.append(rgb[grid][depth[grid] > 0])
+            bgr = np.ascontiguousarray(rgb[..., ::-1])
+            cv2.imwrite(str(tmp / "images" / f"{i:05d}.png"), bgr)
+            np.save(tmp / "depth" / f"{i:05d}.npy", depth)
+            cv2.imwrite(str(tmp / "instance" / f"{i:05d}.png"), inst)
+            cv2.imwrite(str(tmp / "semantic" / f"{i:05d}.png"), sem)
+            video.write(bgr)
+            if progress is not None:
+                progress(i + 1, len(c2w))
+    finally:
+        video.release()
+    if points:
+        trimesh.PointCloud(np.concatenate(points), np.concatenate(colors)).export(tmp / "points3D.ply")
+
+
 def write_scene(out_dir: Path | str, scene: "str | SceneConfig | RoomSpec" = "demo", *,
                 n_views: int | None = None, width: int | None = None, height: int | None = None,
                 holdout_every: int | None = None, path: str | None = None,
                 progress: Callable[[int, int], None] | None = None, overwrite: bool = False) -> SceneFiles:
     """Render ``scene`` (a named_scene name, a SceneConfig or a RoomSpec) into ``out_dir``.
 
-    The folder is built under a temporary sibling and renamed into place when complete. An
-    existing empty ``out_dir`` is replaced; a non-empty one only with ``overwrite``.
-    ``progress(done, total)`` is called after each rendered frame (on the calling thread).
+    Keyword arguments override the scene's capture settings. The folder is built under a
+    temporary sibling and renamed into place when complete. An existing empty ``out_dir`` is
+    replaced; a non-empty one only with ``overwrite``. ``progress(done, total)`` is called after
+    each rendered frame, on the calling thread.
     """
     import time
 
-    import cv2
+    import trimesh
 
     from cloudstudio.io.atomic import atomic_dir, atomic_write_json
     from cloudstudio.io.errors import InputError
@@ -388,37 +431,12 @@ def write_scene(out_dir: Path | str, scene: "str | SceneConfig | RoomSpec" = "de
     k = cfg.holdout_every
     test = [i for i in range(cfg.n_views) if k > 0 and i % k == 0]
     with atomic_dir(out, replace=out.exists()) as tmp:
-        for sub in ("images", "depth", "instance", "semantic", "meshes"):
-            (tmp / sub).mkdir()
-        video = cv2.VideoWriter(str(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), cfg.fps,
-                                (cfg.width, cfg.height))
-        if not video.isOpened():
-            raise RuntimeError("OpenCV cannot open an mp4v VideoWriter (FFmpeg backend missing?)")
-        stride = max(1, round(math.sqrt(cfg.width * cfg.height * max(1, cfg.n_views - len(test)) / 60000)))
-        grid = (slice(stride // 2, None, stride),) * 2  # the pixels backproject() samples
-        points, colors = [], []
-        try:
-            for i, (rgb, depth, inst, sem) in enumerate(iter_render(room, c2w, intr)):
-                if i not in test:  # ground-truth surface samples (~60k) for initialisation / bounds
-                    points.append(backproject(depth, c2w[i], intr, stride))
-                    colors.append(rgb[grid][depth[grid] > 0])
-                bgr = np.ascontiguousarray(rgb[..., ::-1])
-                cv2.imwrite(str(tmp / "images" / f"{i:05d}.png"), bgr)
-                np.save(tmp / "depth" / f"{i:05d}.npy", depth)
-                cv2.imwrite(str(tmp / "instance" / f"{i:05d}.png"), inst)
-                cv2.imwrite(str(tmp / "semantic" / f"{i:05d}.png"), sem)
-                video.write(bgr)
-                if progress is not None:
-                    progress(i + 1, cfg.n_views)
-        finally:
-            video.release()
+        _write_frames(tmp, room, c2w, intr, cfg, test, progress)
+        (tmp / "meshes").mkdir()
         for o in room.objects:
             o.world_trimesh().export(tmp / "meshes" / f"object_{o.id:02d}.ply")
-        import trimesh
-
-        trimesh.util.concatenate([s.world_trimesh() for s in room.stuff]).export(tmp / "meshes" / "stuff.ply")
-        if points:
-            trimesh.PointCloud(np.concatenate(points), np.concatenate(colors)).export(tmp / "points3D.ply")
+        stuff = trimesh.util.concatenate([s.world_trimesh() for s in room.stuff])
+        stuff.export(tmp / "meshes" / "stuff.ply")
         atomic_write_json(tmp / "transforms.json", _transforms_json(intr, c2w, test))
         atomic_write_json(tmp / "gt.json", _gt_json(cfg, room, intr, c2w, test))
     return SceneFiles(out, out / "transforms.json", out / "gt.json", out / "video.mp4",

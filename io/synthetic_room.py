@@ -379,30 +379,35 @@ def furniture_parts(item: FurnitureItem) -> list[Part]:
     if k == "table":
         w, d, h, t, leg = p["w"], p["d"], p["h"], 0.04, 0.06
         lx, ly = w / 2 - leg / 2 - 0.05, d / 2 - leg / 2 - 0.05
-        legs = [Part("box", (sx * lx, sy * ly, (h - t) / 2), (leg, leg, h - t)) for sx in (-1, 1) for sy in (-1, 1)]
-        return [Part("box", (0, 0, h - t / 2), (w, d, t))] + legs
+        return [Part("box", (0, 0, h - t / 2), (w, d, t))] + _legs(lx, ly, leg, h - t)
     if k == "chair":
         w, d, sh, t, leg = p["w"], p["d"], p["seat_h"], 0.04, 0.04
-        lx, ly = w / 2 - leg / 2, d / 2 - leg / 2
-        legs = [Part("box", (sx * lx, sy * ly, (sh - t) / 2), (leg, leg, sh - t)) for sx in (-1, 1) for sy in (-1, 1)]
         back = Part("box", (0, -d / 2 + t / 2, sh + p["back_h"] / 2), (w, t, p["back_h"]))
-        return [Part("box", (0, 0, sh - t / 2), (w, d, t)), back] + legs
+        seat = Part("box", (0, 0, sh - t / 2), (w, d, t))
+        return [seat, back] + _legs(w / 2 - leg / 2, d / 2 - leg / 2, leg, sh - t)
     if k == "sofa":
         w, d, h, sh, aw, bt, ah = p["w"], p["d"], p["h"], 0.42, 0.18, 0.22, 0.62
+        arms = [Part("box", (sx * (w / 2 - aw / 2), bt / 2, (sh + ah) / 2), (aw, d - bt, ah - sh))
+                for sx in (-1, 1)]
         return [Part("box", (0, 0, sh / 2), (w, d, sh)),
-                Part("box", (0, -d / 2 + bt / 2, (sh + h) / 2), (w, bt, h - sh))] + [
-                Part("box", (sx * (w / 2 - aw / 2), bt / 2, (sh + ah) / 2), (aw, d - bt, ah - sh)) for sx in (-1, 1)]
+                Part("box", (0, -d / 2 + bt / 2, (sh + h) / 2), (w, bt, h - sh))] + arms
     if k == "shelf":
         return _shelf_parts(p)
     if k == "lamp":
         h = p["h"]
-        return [Part("cyl", (0, 0, 0), (0.16, 0.16, 0.03)), Part("cyl", (0, 0, 0.03), (0.015, 0.015, h - 0.28)),
+        return [Part("cyl", (0, 0, 0), (0.16, 0.16, 0.03)),
+                Part("cyl", (0, 0, 0.03), (0.015, 0.015, h - 0.28)),
                 Part("cyl", (0, 0, h - 0.25), (0.22, 0.13, 0.25))]
     if k == "box":
         return [Part("box", (0, 0, p["h"] / 2), (p["w"], p["d"], p["h"]))]
     if k == "cup":
         return [Part("cyl", (0, 0, 0), (p["r"] * 0.85, p["r"], p["h"]))]
     raise ValueError(f"unknown furniture kind {k!r}; known: {sorted(KIND_CLASS)}")
+
+
+def _legs(lx: float, ly: float, leg: float, h: float) -> list[Part]:
+    """Four square legs of side ``leg`` and height ``h`` at (+-lx, +-ly)."""
+    return [Part("box", (sx * lx, sy * ly, h / 2), (leg, leg, h)) for sx in (-1, 1) for sy in (-1, 1)]
 
 
 def _shelf_parts(p: dict[str, float]) -> list[Part]:
@@ -435,7 +440,8 @@ def _style(rng: np.random.Generator, cls: int, hue: float | None = None) -> dict
         return {"hue": fixed[0] + rng.uniform(-0.03, 0.03), "sat": fixed[1], "val": fixed[2]}
     if cls == 2:
         return {"hue": rng.random(), "sat": rng.uniform(0.2, 0.35), "val": rng.uniform(0.78, 0.9)}
-    return {"hue": rng.random() if hue is None else hue, "sat": rng.uniform(0.45, 0.8), "val": rng.uniform(0.5, 0.8)}
+    hue = rng.random() if hue is None else hue
+    return {"hue": hue, "sat": rng.uniform(0.45, 0.8), "val": rng.uniform(0.5, 0.8)}
 
 
 def build_room(spec: RoomSpec, textured: bool = True) -> Room:
@@ -453,7 +459,8 @@ def build_room(spec: RoomSpec, textured: bool = True) -> Room:
     for i, (name, cls, chart) in enumerate(surfaces):
         rng = np.random.default_rng([spec.seed, 100 + i])
         style = _style(rng, cls) if textured else None
-        stuff.append(RoomObject(0, cls, name, np.eye(4), _mesh_from_charts([chart], rng, style, spec.texels_per_m)))
+        mesh = _mesh_from_charts([chart], rng, style, spec.texels_per_m)
+        stuff.append(RoomObject(0, cls, name, np.eye(4), mesh))
     objects = []
     hue0 = np.random.default_rng([spec.seed, 999]).random()
     for k, item in enumerate(spec.items, start=1):
@@ -480,7 +487,8 @@ def _table(rng, name, x, y, w=(1.1, 1.4), d=(0.7, 0.9), h=(0.72, 0.78)) -> Furni
 
 
 def _chair(name, x, y, yaw) -> FurnitureItem:
-    return FurnitureItem("chair", name, x, y, yaw, 0.0, {"w": 0.46, "d": 0.46, "seat_h": 0.46, "back_h": 0.42})
+    dims = {"w": 0.46, "d": 0.46, "seat_h": 0.46, "back_h": 0.42}
+    return FurnitureItem("chair", name, x, y, yaw, 0.0, dims)
 
 
 def _on_table(rng, table: FurnitureItem, kinds: str) -> list[FurnitureItem]:
@@ -521,7 +529,8 @@ def make_room_spec(seed: int, layout: str = "living") -> RoomSpec:
         raise ValueError(f"unknown layout {layout!r}; choose one of {LAYOUTS}")
     rng = np.random.default_rng([seed, 7])
     big = layout in ("living", "bedroom")
-    W, D = (rng.uniform(5.6, 6.4), rng.uniform(4.6, 5.2)) if big else (rng.uniform(4.6, 5.0), rng.uniform(4.2, 4.6))
+    W, D = ((rng.uniform(5.6, 6.4), rng.uniform(4.6, 5.2)) if big
+            else (rng.uniform(4.6, 5.0), rng.uniform(4.2, 4.6)))
     H = rng.uniform(2.5, 2.8)
     items: list[FurnitureItem] = []
     if layout == "living":

@@ -169,3 +169,18 @@ def test_photos_of_mixed_sizes_in_a_path_with_spaces_and_accents(workdir: Path, 
     assert (out / "sfm" / "points.ply").stat().st_size > 1000
     log = (out / "logs" / "cloudstudio.log").read_text()
     assert "stage capture: done" in log and "stage sfm: done" in log
+
+
+@pytest.mark.skipif(not (DATA / "cup" / "sparse" / "0").is_dir(), reason="shared data not present")
+def test_import_colmap_then_export_transforms_round_trip(workdir: Path) -> None:
+    from cloudstudio.io.dataset import load_colmap_model, load_transforms_json
+    out = workdir / "out" / "cup"
+    assert main(["import", str(DATA / "cup" / "sparse" / "0"), "-o", str(out)]) == 0
+    ref = load_colmap_model(DATA / "cup" / "sparse" / "0", DATA / "cup" / "images")
+    assert len(list((out / "frames").iterdir())) == 77
+    tj = workdir / "out" / "cup.json"
+    assert main(["cameras", str(out), "-o", str(tj)]) == 0
+    back = load_transforms_json(tj)
+    np.testing.assert_allclose(back.c2w, ref.c2w, atol=1e-9)
+    assert back.intrinsics[0] == ref.intrinsics[0]
+    assert main(["import", str(workdir / "nothing-here"), "-o", str(workdir / "out" / "x")]) == 2

@@ -8,8 +8,6 @@ upload, same geometry); only the texture-richness test uses the real density.
 from __future__ import annotations
 
 import json
-import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,8 +16,7 @@ from cloudstudio.io.cameras import project
 from cloudstudio.io.synthetic import (Add, Move, Remove, apply_edit, backproject, camera_path,
                                       default_intrinsics, named_scene, render_edited, render_views,
                                       room_from_gt, write_scene)
-from cloudstudio.io.synthetic_room import (CLASSES, LAYOUTS, Part, furniture_parts, make_room,
-                                           make_room_spec)
+from cloudstudio.io.synthetic_room import CLASSES, LAYOUTS, furniture_parts, make_room, make_room_spec
 
 
 FAST_TEXELS = 100.0
@@ -40,14 +37,18 @@ DOWN = np.diag([1.0, -1.0, -1.0])  # camera +z = world -z, +x = world +x, +y = w
 UP = np.eye(3)  # camera +z = world +z, +x = world +x, so +y = z cross x = world +y
 
 
+def _corners(lo, hi) -> np.ndarray:
+    """(8, 3) corners of the box [lo, hi]."""
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
 def _world_part_boxes(spec, name):
     item = next(it for it in spec.items if it.name == name)
     T = item.pose()
     boxes = []
     for part in furniture_parts(item):
         lo, hi = part.aabb()
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        w = corners @ T[:3, :3].T + T[:3, 3]
+        w = _corners(lo, hi) @ T[:3, :3].T + T[:3, 3]
         boxes.append(np.stack([w.min(0), w.max(0)]))
     return boxes
 
@@ -95,14 +96,16 @@ def test_backprojected_pixels_land_on_their_surfaces(room):
         pts = backproject(v.depth[k], c2w[k], intr).reshape(60, 80, 3)
         sem = v.semantic[k]
         assert (sem == 1).sum() > 100
-        np.testing.assert_allclose(pts[sem == 1][:, 2], 0.0, atol=2e-3)  # floor z = 0
+        # floor z = 0; 2e-4 m allows 24-bit depth quantisation (~z^2 * 1.2e-6 m) at 5.5 m and
+        # would fail if depth were sampled off the pixel centre (an MSAA sample: ~mm here)
+        np.testing.assert_allclose(pts[sem == 1][:, 2], 0.0, atol=2e-4)
         walls = pts[sem == 2]
         to_wall = np.minimum(abs(abs(walls[:, 0]) - s.width / 2), abs(abs(walls[:, 1]) - s.depth / 2))
-        assert to_wall.max() < 5e-3
+        assert to_wall.max() < 2e-4
         for oid in np.unique(v.instance[k])[1:]:  # every object pixel lies in that object's box
             lo, hi = room.object(int(oid)).aabb()
             p = pts[v.instance[k] == oid]
-            assert (p > lo - 5e-3).all() and (p < hi + 5e-3).all()
+            assert (p > lo - 2e-4).all() and (p < hi + 2e-4).all()
 
 
 def test_instance_ids_and_masks_match_projected_boxes(room):
@@ -121,8 +124,7 @@ def test_instance_ids_and_masks_match_projected_boxes(room):
             mask = v.instance[k] == oid
             assert (v.semantic[k][mask] == obj.cls).all()
             lo, hi = obj.aabb()
-            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-            uv, _ = project(corners, c2w[k], intr)
+            uv, _ = project(_corners(lo, hi), c2w[k], intr)
             rows, cols = np.nonzero(mask)
             # every pixel centre of the mask lies inside the projected box's rectangle
             assert cols.min() + 0.5 >= uv[:, 0].min() - 1e-6 and cols.max() + 0.5 <= uv[:, 0].max() + 1e-6
@@ -210,8 +212,8 @@ def test_remove_reveals_what_was_behind(room):
     assert (after.depth[0][mask] >= before.depth[0][mask] - 1e-4).all()
     assert (after.depth[0][mask] > before.depth[0][mask] + 1e-3).mean() > 0.8
     assert (after.instance[0][mask] == 1).mean() > 0.5  # mostly the table (id 1) under it
-    for a, b in ((after.depth, before.depth), (after.instance, before.instance), (after.semantic, before.semantic)):
-        np.testing.assert_array_equal(a[0][~mask], b[0][~mask])
+    for name in ("depth", "instance", "semantic"):
+        np.testing.assert_array_equal(getattr(after, name)[0][~mask], getattr(before, name)[0][~mask])
     # colour is anti-aliased on edges: bit-exact outside a 1-pixel ring around the old mask
     ring = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     np.testing.assert_array_equal(after.rgb[0][~ring], before.rgb[0][~ring])
@@ -321,11 +323,12 @@ def test_scene_folder_contents(scene_dir):
 
 
 def test_transforms_json_matches_gt(scene_dir):
-    dataset = pytest.importorskip("cloudstudio.io.dataset", reason="io.dataset (helper 'cameras') not written yet")
+    dataset = pytest.importorskip("cloudstudio.io.dataset", reason="io.dataset not written yet")
     scene = dataset.load_transforms_json(scene_dir.transforms)
     gt = json.loads(scene_dir.gt.read_text())
     np.testing.assert_allclose(scene.c2w, np.asarray(gt["c2w"]), atol=1e-12)
-    assert scene.test_indices == [0, 3] and [p.name for p in scene.image_paths][:2] == ["00000.png", "00001.png"]
+    assert scene.test_indices == [0, 3]
+    assert [p.name for p in scene.image_paths][:2] == ["00000.png", "00001.png"]
     assert scene.intrinsics[0].to_dict() == gt["intrinsics"]
     assert scene.points is not None and len(scene.points) > 1000
     np.testing.assert_allclose(scene.up, [0, 0, 1])
@@ -333,8 +336,9 @@ def test_transforms_json_matches_gt(scene_dir):
 
 def test_write_scene_is_deterministic_and_seed_dependent(scene_dir, tmp_path):
     # the path depends on n_views (one loop), so "again" repeats the fixture's exact arguments
-    again = write_scene(tmp_path / "again", _fast("table_top", 3), n_views=6, width=64, height=48, holdout_every=3)
-    other = write_scene(tmp_path / "other", _fast("table_top", 4), n_views=6, width=64, height=48, holdout_every=3)
+    size = {"n_views": 6, "width": 64, "height": 48, "holdout_every": 3}
+    again = write_scene(tmp_path / "again", _fast("table_top", 3), **size)
+    other = write_scene(tmp_path / "other", _fast("table_top", 4), **size)
     for i in range(2):
         assert again.images[i].read_bytes() == scene_dir.images[i].read_bytes()
         assert other.images[i].read_bytes() != scene_dir.images[i].read_bytes()

@@ -1,0 +1,152 @@
+"""Input encodings: multi-resolution hash grid (instant-ngp) and spherical harmonics.
+
+Hash grid
+---------
+Positions x in [0, 1]^3 (values outside are clamped). Level l has resolution
+N_l = floor(base_res * b**l) with b = exp((ln max_res - ln base_res) / (num_levels - 1)), as
+nerfstudio's torch HashEncoding. The level's lattice has (N_l + 1)^3 vertices. A level whose
+lattice fits the table ((N_l + 1)^3 <= 2^log2_hashmap_size) is indexed DENSELY
+(i + j (N+1) + k (N+1)^2: no collisions, and a smaller table slice); finer levels are HASHED with
+instant-ngp's primes, (i * 1) xor (j * 2654435761) xor (k * 805459861) mod 2^log2 (int64 products
+keep the low 32 bits of tcnn's uint32 arithmetic, so for a power-of-two table the index is
+tcnn's). Features are trilinearly interpolated from the 8 corners; the output is
+(n, num_levels * features_per_level), level-major. Differentiable to the table and to x.
+All levels share one parameter ``table`` (sum of level sizes, F), init U(-1e-4, 1e-4) as tcnn.
+
+``hash_grid_reference`` is the slow obviously-correct version (a Python loop over levels and
+the 8 corners) that tests compare with on outputs and gradients. Pure torch: tcnn is not
+available on these CPUs; a compiled CPU kernel may replace ``HashGridEncoding.forward`` later
+(the issue measured the gather backward at ~57 % of the time) and must match the reference.
+
+Spherical harmonics
+-------------------
+``sh_encode(d, degree)`` gives degree**2 real SH components of unit directions d (..., 3) (degree
+4 -> 16 values, bands 0..3), with tcnn's SphericalHarmonics constants and signs (tcnn takes
+(d+1)/2 and undoes it internally; here d itself is passed). Y_0 = 0.28209479 for every d.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+PRIMES = (1, 2654435761, 805459861)
+_CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
+
+
+def level_resolutions(num_levels: int, base_res: int, max_res: int) -> list[int]:
+    """Grid resolution N_l of every level (nerfstudio's floor(base * b**l))."""
+    if num_levels < 1 or base_res < 1 or max_res < base_res:
+        raise ValueError(f"bad hash grid levels={num_levels} base={base_res} max={max_res}")
+    if num_levels == 1:
+        return [base_res]
+    growth = math.exp((math.log(max_res) - math.log(base_res)) / (num_levels - 1))
+    # 1e-9 so that floor(16 * b**15) is 2048, not 2047.9999999 -> 2047 from rounding
+    return [int(math.floor(base_res * growth**lvl * (1 + 1e-9))) for lvl in range(num_levels)]
+
+
+class HashGridEncoding(nn.Module):
+    """Multi-resolution hash grid; forward (n, 3) in [0,1] -> (n, num_levels * features)."""
+
+    def __init__(self, num_levels: int = 16, features_per_level: int = 2, log2_hashmap_size: int = 19,
+                 base_res: int = 16, max_res: int = 2048, init_scale: float = 1e-4) -> None:
+        super().__init__()
+        self.num_levels = num_levels
+        self.features_per_level = features_per_level
+        self.table_size = 2**log2_hashmap_size
+        resolutions = level_resolutions(num_levels, base_res, max_res)
+        dense = [(n + 1) ** 3 <= self.table_size for n in resolutions]
+        sizes = [(n + 1) ** 3 if d else self.table_size for n, d in zip(resolutions, dense)]
+        offsets = [0]
+        for s in sizes[:-1]:
+            offsets.append(offsets[-1] + s)
+        self.resolutions = resolutions
+        self.dense_levels = dense
+        self.level_sizes = sizes
+        self.level_offsets = offsets
+        self.register_buffer("_res", torch.tensor(resolutions, dtype=torch.int64), persistent=False)
+        self.register_buffer("_dense", torch.tensor(dense), persistent=False)
+        self.register_buffer("_offsets", torch.tensor(offsets, dtype=torch.int64), persistent=False)
+        self.table = nn.Parameter(torch.empty(sum(sizes), features_per_level).uniform_(-init_scale, init_scale))
+
+    @property
+    def out_dim(self) -> int:
+        return self.num_levels * self.features_per_level
+
+    def corner_indices(self, corners: torch.Tensor) -> torch.Tensor:
+        """Table rows of integer lattice corners (n, L, 8, 3) -> (n, L, 8), all levels at once."""
+        stride = self._res + 1  # (L,)
+        dense_idx = corners[..., 0] + corners[..., 1] * stride[:, None] + corners[..., 2] * (stride * stride)[:, None]
+        hashed = (corners[..., 0] * PRIMES[0]) ^ (corners[..., 1] * PRIMES[1]) ^ (corners[..., 2] * PRIMES[2])
+        hashed = hashed & (self.table_size - 1)
+        idx = torch.where(self._dense[:, None], dense_idx, hashed)
+        return idx + self._offsets[:, None]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 2 or x.shape[-1] != 3:
+            raise ValueError(f"hash grid expects (n, 3) positions, got {tuple(x.shape)}")
+        res_f = self._res.to(x.dtype)
+        scaled = torch.clamp(x, 0.0, 1.0)[:, None, :] * res_f[None, :, None]  # (n, L, 3)
+        # clamp so x = 1 uses the last cell with frac 1 (corner N exists, N + 1 does not)
+        base = torch.minimum(torch.floor(scaled).long(), (self._res - 1)[None, :, None])
+        frac = scaled - base.to(x.dtype)  # (n, L, 3), carries the gradient to x
+        corners = base[:, :, None, :] + _CORNERS.to(x.device)[None, None]  # (n, L, 8, 3)
+        idx = self.corner_indices(corners)  # (n, L, 8)
+        bits = _CORNERS.to(x.device, x.dtype)  # (8, 3)
+        f = frac[:, :, None, :]
+        w = torch.prod(bits * f + (1 - bits) * (1 - f), dim=-1)  # (n, L, 8)
+        feats = nn.functional.embedding(idx, self.table)  # (n, L, 8, F)
+        out = torch.sum(feats * w[..., None], dim=2)  # (n, L, F)
+        return out.reshape(x.shape[0], self.out_dim)
+
+
+def hash_grid_reference(enc: HashGridEncoding, x: torch.Tensor) -> torch.Tensor:
+    """Slow, obviously correct hash grid: loop over levels and the 8 corners (tests only)."""
+    x = torch.clamp(x, 0.0, 1.0)
+    t = enc.table_size
+    outs = []
+    for lvl, n in enumerate(enc.resolutions):
+        pos = x * n
+        cell = torch.clamp(torch.floor(pos), max=n - 1)
+        frac = pos - cell
+        cell = cell.long()
+        acc = torch.zeros(x.shape[0], enc.features_per_level, dtype=x.dtype)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    i, j, k = cell[:, 0] + dx, cell[:, 1] + dy, cell[:, 2] + dz
+                    if enc.dense_levels[lvl]:
+                        row = i + j * (n + 1) + k * (n + 1) ** 2
+                    else:
+                        row = torch.remainder(i ^ (j * 2654435761) ^ (k * 805459861), t)
+                    wx = frac[:, 0] if dx else 1 - frac[:, 0]
+                    wy = frac[:, 1] if dy else 1 - frac[:, 1]
+                    wz = frac[:, 2] if dz else 1 - frac[:, 2]
+                    acc = acc + (wx * wy * wz)[:, None] * enc.table[enc.level_offsets[lvl] + row]
+        outs.append(acc)
+    return torch.cat(outs, dim=-1)
+
+
+def sh_encode(directions: torch.Tensor, degree: int = 4) -> torch.Tensor:
+    """Real spherical harmonics (..., degree**2) of unit directions (..., 3); degree 1..4."""
+    if directions.shape[-1] != 3:
+        raise ValueError(f"directions must be (..., 3), got {tuple(directions.shape)}")
+    if not 1 <= degree <= 4:
+        raise ValueError(f"SH degree must be 1..4 (1, 4, 9 or 16 components), got {degree}")
+    x, y, z = directions.unbind(-1)
+    out = [torch.full_like(x, 0.28209479177387814)]
+    if degree > 1:
+        out += [-0.48860251190291987 * y, 0.48860251190291987 * z, -0.48860251190291987 * x]
+    if degree > 2:
+        xx, yy, zz = x * x, y * y, z * z
+        out += [1.0925484305920792 * x * y, -1.0925484305920792 * y * z,
+                0.94617469575755997 * zz - 0.31539156525251999, -1.0925484305920792 * x * z,
+                0.54627421529603959 * (xx - yy)]
+    if degree > 3:
+        out += [0.59004358992664352 * y * (-3.0 * xx + yy), 2.8906114426405538 * x * y * z,
+                0.45704579946446572 * y * (1.0 - 5.0 * zz), 0.3731763325901154 * z * (5.0 * zz - 3.0),
+                0.45704579946446572 * x * (1.0 - 5.0 * zz), 1.4453057213202769 * z * (xx - yy),
+                0.59004358992664352 * x * (-xx + 3.0 * yy)]
+    return torch.stack(out, dim=-1)
