@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -33,8 +32,10 @@ from typing import Any
 
 import numpy as np
 
+from cloudstudio.io.atomic import atomic_write_json
 from cloudstudio.io.cameras import Intrinsics, opencv_to_opengl, opengl_to_opencv
 from cloudstudio.io.errors import InputError
+from cloudstudio.io.ply import read_points_ply, write_points_ply
 
 log = logging.getLogger(__name__)
 
@@ -220,18 +221,6 @@ def _image_size(path: Path) -> tuple[int, int]:
         return im.size
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call write(temp_name) on a temp file beside ``path``, then rename it into place: an
-    interrupted save never leaves a half-written file (the temp keeps the suffix for Open3D)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-
-
 # ------------------------------------------------------------------------- transforms.json
 _INTR_KEYS = ("w", "h", "fl_x", "fl_y", "cx", "cy", "camera_angle_x", "camera_angle_y",
               "k1", "k2", "k3", "k4", "p1", "p2", "camera_model", "is_fisheye")
@@ -308,13 +297,8 @@ def _frame_c2w(frame: dict, source: Path) -> np.ndarray:
 
 
 def _read_ply(path: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
-    from cloudstudio.io.cameras import import_open3d
-
-    pcd = import_open3d().io.read_point_cloud(str(path))
-    if not pcd.has_points():
-        return None, None
-    cols = np.round(np.asarray(pcd.colors) * 255).astype(np.uint8) if pcd.has_colors() else None
-    return np.asarray(pcd.points, dtype=np.float32), cols
+    xyz, rgb = read_points_ply(path)
+    return (xyz, rgb) if len(xyz) else (None, None)
 
 
 def load_transforms_json(path: str | Path) -> SceneData:
@@ -392,23 +376,12 @@ def save_transforms_json(scene: SceneData, path: str | Path) -> Path:
     if scene.points is not None and len(scene.points):
         _write_ply(folder / "sparse_pc.ply", scene.points, scene.point_colors)
         out["ply_file_path"] = "sparse_pc.ply"
-    _atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(out, indent=2), "utf-8"))
+    atomic_write_json(path, out)
     return path
 
 
 def _write_ply(path: Path, points: np.ndarray, colors: np.ndarray | None) -> None:
-    from cloudstudio.io.cameras import import_open3d
-
-    o3d = import_open3d()
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    if colors is not None:
-        pcd.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
-
-    def write(tmp: str) -> None:
-        if not o3d.io.write_point_cloud(tmp, pcd):
-            raise OSError(f"Open3D could not write {tmp}")
-
-    _atomic_write(path, write)
+    write_points_ply(path, points, colors if colors is not None else np.full((len(points), 3), 128, np.uint8))
 
 
 # ------------------------------------------------------------------------- COLMAP, LLFF

@@ -50,7 +50,8 @@ class SfMConfig:
     """How to run SfM. Defaults chosen by `cloudstudio bench sfm` on this project's machines."""
 
     max_image_side: int = 1280        # SIFT runs on frames downscaled to this longest side (px)
-    max_features: int = 4096          # per image
+    max_features: int = 4096          # per image, at most ...
+    pixels_per_feature: int = 150     # ... and one per this many pixels (640x480 -> 2048)
     matching: str = "auto"            # auto | sequential | exhaustive
     exhaustive_max_images: int = 120  # auto: exhaustive up to this many photos
     overlap: int = 10                 # sequential neighbours matched per frame
@@ -124,7 +125,10 @@ def extract(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
     eo = pycolmap.FeatureExtractionOptions()
     eo.max_image_size = config.max_image_side
     eo.num_threads = config.num_threads
-    eo.sift.max_num_features = config.max_features
+    from PIL import Image
+    with Image.open(frames[0]) as im:
+        area = im.size[0] * im.size[1]
+    eo.sift.max_num_features = int(min(config.max_features, max(1024, area // config.pixels_per_feature)))
     done = 0
     for group in _size_groups(frames):
         camera_id = -1
@@ -211,11 +215,8 @@ def match(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
     return mode
 
 
-def map_cameras(db: Path, frames: Sequence[Path], out_dir: Path, config: SfMConfig, kind: str,
-                progress: Progress | None = None, cancel=None) -> tuple[object, int]:
-    """Incremental mapping; returns (largest pycolmap.Reconstruction or None, number of models)."""
+def _pipeline_options(config: SfMConfig, kind: str):
     import pycolmap
-    pycolmap.set_random_seed(config.seed)
     op = pycolmap.IncrementalPipelineOptions()
     op.num_threads = config.num_threads
     op.random_seed = config.seed
@@ -223,6 +224,15 @@ def map_cameras(db: Path, frames: Sequence[Path], out_dir: Path, config: SfMConf
     op.triangulation.random_seed = config.seed
     refine_pp = config.refine_principal_point
     op.ba_refine_principal_point = (kind == "images") if refine_pp is None else refine_pp
+    return op
+
+
+def map_cameras(db: Path, frames: Sequence[Path], out_dir: Path, config: SfMConfig, kind: str,
+                progress: Progress | None = None, cancel=None) -> tuple[object, int]:
+    """Incremental mapping; returns (largest pycolmap.Reconstruction or None, number of models)."""
+    import pycolmap
+    pycolmap.set_random_seed(config.seed)
+    op = _pipeline_options(config, kind)
     counter = {"n": 0}
 
     def next_image() -> None:
@@ -341,8 +351,10 @@ def diagnose(db: Path, n_frames: int, n_registered: int) -> ReconstructionError:
 
 
 def _close_loops(db, frames, work_dir, config, kind, rec, n_models, seconds, stage_progress, cancel):
-    """Second pass: match pose-guided loop pairs of the first model and map again; keeps the new
-    model only if it registers at least as many frames."""
+    """Second pass: match pose-guided loop pairs of the first model, re-triangulate every track
+    with them (so tracks join across the loop) and bundle-adjust poses, intrinsics and points.
+    Re-running the whole incremental mapping instead cost as much again as the first pass."""
+    import pycolmap
     first = result_from_reconstruction(rec, frames)
     order = {p.name: i for i, p in enumerate(frames)}
     pairs = loop_pairs(first.c2w, [order[n] for n in first.names], first.points, config)
@@ -351,10 +363,18 @@ def _close_loops(db, frames, work_dir, config, kind, rec, n_models, seconds, sta
         return rec, n_models
     t0 = time.perf_counter()
     _match_pairs(db, frames, pairs, config, stage_progress("matching"))
-    rec2, n2 = map_cameras(db, frames, work_dir / "models2", config, kind, stage_progress("mapping"), cancel)
+    out = work_dir / "models2"
+    out.mkdir(parents=True, exist_ok=True)
+    rec2 = pycolmap.triangulate_points(rec, db, frames[0].parent, out, clear_points=True,
+                                       options=_pipeline_options(config, kind))
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_principal_point = _pipeline_options(config, kind).ba_refine_principal_point
+    ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1  # a wrong loop match must not pull
+    pycolmap.bundle_adjustment(rec2, ba)
     seconds["loop_closure"] = time.perf_counter() - t0
-    if rec2 is not None and rec2.num_reg_images() >= rec.num_reg_images():
-        return rec2, n2
+    if rec2.num_reg_images() >= rec.num_reg_images() and rec2.num_points3D() > 0:
+        return rec2, n_models
     return rec, n_models
 
 

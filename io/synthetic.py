@@ -12,6 +12,9 @@ Rendering (pyrender 0.1.45 offscreen, EGL), two passes per view, both determinis
   (instance & 255, instance >> 8, semantic class) and depth is the z-depth (metres along camera +z)
   at the pixel centre, 0 where nothing was hit.
 
+Thread affinity: any thread; each render call creates, uses and releases its own EGL context on
+the calling thread, so a generator from :func:`iter_render` must be consumed on one thread.
+
 Scene folder written by :func:`write_scene` (frame i everywhere is video frame i)::
 
     images/00000.png       RGB uint8

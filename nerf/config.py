@@ -17,7 +17,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as _field
 from typing import Literal
 
 from cloudstudio.io.errors import InputError
@@ -38,7 +39,7 @@ class HashGridConfig:
 class FieldConfig:
     """NerfactoField: hash grid -> density MLP (+ geo features) -> colour MLP."""
 
-    grid: HashGridConfig = field(default_factory=HashGridConfig)
+    grid: HashGridConfig = _field(default_factory=HashGridConfig)
     num_layers: int = 2  # density MLP layers (tcnn n_hidden_layers = num_layers - 1)
     hidden_dim: int = 64
     geo_feat_dim: int = 15
@@ -113,9 +114,9 @@ def _camera_opt_group() -> OptimizerGroupConfig:
 
 @dataclass
 class OptimConfig:
-    fields: OptimizerGroupConfig = field(default_factory=OptimizerGroupConfig)
-    proposal_networks: OptimizerGroupConfig = field(default_factory=OptimizerGroupConfig)
-    camera_opt: OptimizerGroupConfig = field(default_factory=_camera_opt_group)
+    fields: OptimizerGroupConfig = _field(default_factory=OptimizerGroupConfig)
+    proposal_networks: OptimizerGroupConfig = _field(default_factory=OptimizerGroupConfig)
+    camera_opt: OptimizerGroupConfig = _field(default_factory=_camera_opt_group)
 
 
 @dataclass
@@ -129,12 +130,12 @@ class CameraOptConfig:
 class NerfactoConfig:
     """Everything the nerfacto model and its trainer need; JSON-serialisable."""
 
-    field: FieldConfig = field(default_factory=FieldConfig)
-    proposal_nets: tuple[ProposalNetConfig, ...] = field(default_factory=_default_proposal_nets)
-    sampler: SamplerConfig = field(default_factory=SamplerConfig)
-    losses: LossConfig = field(default_factory=LossConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    camera_opt: CameraOptConfig = field(default_factory=CameraOptConfig)
+    field: FieldConfig = _field(default_factory=FieldConfig)
+    proposal_nets: tuple[ProposalNetConfig, ...] = _field(default_factory=_default_proposal_nets)
+    sampler: SamplerConfig = _field(default_factory=SamplerConfig)
+    losses: LossConfig = _field(default_factory=LossConfig)
+    optim: OptimConfig = _field(default_factory=OptimConfig)
+    camera_opt: CameraOptConfig = _field(default_factory=CameraOptConfig)
     near_plane: float = 0.05
     far_plane: float = 1000.0
     background_color: Literal["last_sample", "black", "white", "random"] = "last_sample"

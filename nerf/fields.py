@@ -1,0 +1,138 @@
+"""Radiance fields: nerfacto's field and the proposal density fields, in pure torch.
+
+NerfactoField (nerfstudio's NerfactoField with tcnn replaced by torch.nn):
+  position (..., 3) -> contraction -> [0,1]^3 -> hash grid -> density MLP -> (raw density, geo
+  features (geo_feat_dim)); density = average_init_density * trunc_exp(raw) (so a fresh field
+  starts near the chosen mean density); positions outside the unit cube get density 0
+  (nerfstudio's selector).
+  (SH(direction), geo features, appearance embedding of the image) -> colour MLP -> sigmoid RGB.
+  In eval the appearance embedding is the mean over training images (or zeros), as nerfstudio.
+MLP layer counts are tcnn's: ``num_layers`` Linear layers in all (num_layers - 1 hidden ReLU
+layers of width hidden_dim), no output activation (the density head's is trunc_exp).
+Units: positions in model units; densities per model unit; rgb in [0, 1].
+Shapes: positions (n_rays, n_samples, 3) or (n, 3); outputs match the leading shape.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cloudstudio.nerf.activations import trunc_exp
+from cloudstudio.nerf.config import FieldConfig, ProposalNetConfig
+from cloudstudio.nerf.contraction import contract, to_unit_cube
+from cloudstudio.nerf.encodings import HashGridEncoding, sh_encode
+
+
+def mlp(in_dim: int, out_dim: int, hidden_dim: int, num_layers: int) -> nn.Sequential:
+    """``num_layers`` Linear layers with ReLU between them (tcnn n_hidden_layers = num_layers - 1)."""
+    if num_layers < 1:
+        raise ValueError("an MLP needs at least one layer")
+    dims = [in_dim] + [hidden_dim] * (num_layers - 1) + [out_dim]
+    layers: list[nn.Module] = []
+    for i in range(num_layers):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < num_layers - 1:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class _Spatial(nn.Module):
+    """Maps model positions to the grid's [0,1]^3: contraction, or an AABB when it is off."""
+
+    def __init__(self, contraction: str, aabb: torch.Tensor | None) -> None:
+        super().__init__()
+        if contraction not in ("linf", "l2", "none"):
+            raise ValueError(f"contraction must be linf, l2 or none, got {contraction!r}")
+        if contraction == "none" and aabb is None:
+            raise ValueError("contraction 'none' needs an aabb (2, 3)")
+        self.contraction = contraction
+        box = torch.tensor([[-1.0] * 3, [1.0] * 3]) if aabb is None else torch.as_tensor(aabb, dtype=torch.float32)
+        self.register_buffer("aabb", box)
+
+    def forward(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(unit-cube positions (n, 3), inside mask (n,))."""
+        if self.contraction == "none":
+            x = (positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])
+        else:
+            order = float("inf") if self.contraction == "linf" else 2.0
+            x = to_unit_cube(contract(positions, order))
+        inside = ((x > 0.0) & (x < 1.0)).all(dim=-1)
+        return x * inside[..., None], inside
+
+
+class NerfactoField(nn.Module):
+    """nerfacto's field; ``density(positions)`` and ``forward(positions, directions, cams)``."""
+
+    def __init__(self, cfg: FieldConfig, num_images: int, contraction: str = "linf",
+                 aabb: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        g = cfg.grid
+        self.spatial = _Spatial(contraction, aabb)
+        self.encoding = HashGridEncoding(g.num_levels, g.features_per_level, g.log2_hashmap_size, g.base_res, g.max_res)
+        self.mlp_base = mlp(self.encoding.out_dim, 1 + cfg.geo_feat_dim, cfg.hidden_dim, cfg.num_layers)
+        self.appearance_dim = cfg.appearance_embed_dim if cfg.use_appearance_embedding else 0
+        self.embedding_appearance = nn.Embedding(max(num_images, 1), self.appearance_dim) if self.appearance_dim else None
+        in_color = cfg.sh_degree**2 + cfg.geo_feat_dim + self.appearance_dim
+        self.mlp_head = mlp(in_color, 3, cfg.hidden_dim_color, cfg.num_layers_color)
+
+    def density(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(density (...), geo features (..., geo_feat_dim)) at positions (..., 3)."""
+        lead = positions.shape[:-1]
+        x, inside = self.spatial(positions.reshape(-1, 3))
+        h = self.mlp_base(self.encoding(x))
+        raw, geo = h[:, :1], h[:, 1:]
+        sigma = self.cfg.average_init_density * trunc_exp(raw[:, 0]) * inside
+        return sigma.reshape(lead), geo.reshape(*lead, -1)
+
+    def _appearance(self, camera_indices: torch.Tensor | None, n: int, like: torch.Tensor) -> torch.Tensor | None:
+        if self.embedding_appearance is None:
+            return None
+        if self.training:
+            if camera_indices is None:
+                raise ValueError("camera indices are needed for the appearance embedding in training")
+            return self.embedding_appearance(camera_indices.reshape(-1))
+        if self.cfg.use_average_appearance_embedding:
+            return self.embedding_appearance.weight.mean(dim=0).expand(n, -1)
+        return torch.zeros(n, self.appearance_dim, dtype=like.dtype, device=like.device)
+
+    def color(self, directions: torch.Tensor, geo: torch.Tensor, camera_indices: torch.Tensor | None) -> torch.Tensor:
+        """RGB (..., 3) in [0,1]; directions unit (..., 3); camera_indices broadcast to (...)."""
+        lead = directions.shape[:-1]
+        d = sh_encode(directions.reshape(-1, 3), self.cfg.sh_degree)
+        parts = [d, geo.reshape(-1, self.cfg.geo_feat_dim)]
+        cams = None if camera_indices is None else camera_indices.expand(lead)
+        app = self._appearance(cams, d.shape[0], d)
+        if app is not None:
+            parts.append(app)
+        return torch.sigmoid(self.mlp_head(torch.cat(parts, dim=-1))).reshape(*lead, 3)
+
+    def forward(self, positions: torch.Tensor, directions: torch.Tensor,
+                camera_indices: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(density (...), rgb (..., 3))."""
+        sigma, geo = self.density(positions)
+        return sigma, self.color(directions, geo, camera_indices)
+
+
+class ProposalDensityField(nn.Module):
+    """nerfstudio's HashMLPDensityField: a small hash grid + MLP -> density only."""
+
+    def __init__(self, cfg: ProposalNetConfig, average_init_density: float = 0.01, contraction: str = "linf",
+                 aabb: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.average_init_density = average_init_density
+        self.spatial = _Spatial(contraction, aabb)
+        self.encoding = HashGridEncoding(cfg.num_levels, cfg.features_per_level, cfg.log2_hashmap_size,
+                                         cfg.base_res, cfg.max_res)
+        if cfg.use_linear:
+            self.net = nn.Linear(self.encoding.out_dim, 1)
+        else:
+            self.net = mlp(self.encoding.out_dim, 1, cfg.hidden_dim, cfg.num_layers)
+
+    def forward(self, positions: torch.Tensor) -> torch.Tensor:
+        """Density (...) at positions (..., 3)."""
+        lead = positions.shape[:-1]
+        x, inside = self.spatial(positions.reshape(-1, 3))
+        raw = self.net(self.encoding(x))[:, 0]
+        return (self.average_init_density * trunc_exp(raw) * inside).reshape(lead)
