@@ -123,6 +123,7 @@ def _reference_beer(root: Path, scene, frames) -> tuple[np.ndarray, np.ndarray]:
 def run_scene(name: str, data: Path, work: Path) -> dict:
     """Run one scene; returns the JSON record."""
     from cloudstudio.io.errors import UserError
+    ingest_kw: dict = {}
     record: dict = {"scene": name, "registered": 0, "total": 0, "rot_err_deg_median": None,
                     "center_err_rel_median": None, "seconds": None, "stages": {}}
     if name == "synthetic":
@@ -131,6 +132,8 @@ def run_scene(name: str, data: Path, work: Path) -> dict:
         room = demo_room(work)
         record["render_seconds"] = round(time.perf_counter() - t0, 2)
         source, ref = room / "video.mp4", lambda s, f: _reference_synthetic(work, s, f)
+        from cloudstudio.io.demo import demo_capture_config
+        ingest_kw = {"capture_config": demo_capture_config()}
     elif name in STRECHA:
         root = data / "strecha" / name
         source, ref = root / "images", lambda s, f: _reference_strecha(root, s, f)
@@ -141,7 +144,7 @@ def run_scene(name: str, data: Path, work: Path) -> dict:
     else:
         raise SystemExit(f"unknown scene {name!r}; choose from {', '.join(SCENES)}")
     try:
-        summary, seconds, frames, scene = _ingest(source, work / f"{name}-project")
+        summary, seconds, frames, scene = _ingest(source, work / f"{name}-project", **ingest_kw)
     except UserError as exc:
         record["message"] = str(exc)
         return record

@@ -54,6 +54,7 @@ class CaptureConfig:
     max_frames: int = 150  # keyframe budget; more are thinned uniformly
     max_side: int = 1280  # working resolution: longest side in px (never upscaled)
     min_sharpness_ratio: float = 0.5  # a keyframe below ratio x median sharpness is "blurry"
+    window_sharpness: float = 0.8  # keyframe: earliest candidate this sharp relative to its window's best
     min_motion: float = 0.02  # a frame is a candidate from this much motion since the keyframe
     max_motion: float = 0.06  # ... and the window closes past it, so neighbours still overlap
     min_track_fraction: float = 0.6  # window also closes when fewer key features still track

@@ -15,6 +15,17 @@ from typing import Callable
 from cloudstudio.io.errors import ProjectError
 
 
+def demo_capture_config():
+    """Keyframe settings for the demo video.
+
+    The demo room is rendered at 10 fps with every frame already about as far from the last as a
+    keyframe (1-2.5 % of the image diagonal), so the default min_motion (tuned for 30 fps phone
+    video) would drop a third of it; 1 % keeps nearly all 90 frames.
+    """
+    from cloudstudio.io.capture import CaptureConfig
+    return CaptureConfig(min_motion=0.01)
+
+
 def demo_room(out: Path, progress: Callable[[str, int, int], None] | None = None) -> Path:
     """Render the demo room into out/demo-room unless a complete copy is already there."""
     from cloudstudio.io.atomic import atomic_dir
@@ -43,4 +54,5 @@ def run_demo(out: Path, progress: Callable[[str, int, int], None] | None = None)
     elif project.exists() and any(project.iterdir()):
         raise ProjectError(f"'{project}' exists and is not a cloudstudio demo project; it was left untouched.",
                            "Choose another --out folder.")
-    return ingest(room / "video.mp4", project, overwrite=project.exists(), progress=progress)
+    return ingest(room / "video.mp4", project, overwrite=project.exists(),
+                  capture_config=demo_capture_config(), progress=progress)

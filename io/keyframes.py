@@ -13,8 +13,11 @@ How a keyframe is chosen:
   keyframe's features still alive (a proxy for overlap: features leave as the view leaves);
 - a frame whose motion is at least ``min_motion`` is a candidate (enough parallax);
 - the candidate window closes when motion passes ``max_motion``, tracking falls below
-  ``min_track_fraction`` (overlap dropping), or it holds ``max_window`` frames; the sharpest
-  candidate becomes the next keyframe and the frames after it are re-tracked from it;
+  ``min_track_fraction`` (overlap dropping), or it holds ``max_window`` frames; the EARLIEST
+  candidate at least ``window_sharpness`` x as sharp as the window's sharpest becomes the next
+  keyframe (earliest keeps the overlap between keyframes high — picking the sharpest left
+  20-frame gaps in the beer video where SfM split the model in two — while blurred frames are
+  still passed over), and the frames after it are re-tracked from it;
 - a jump with no candidate (a cut, a whip pan) makes the last frame before it the keyframe, or
   the jumping frame itself when there is none, and counts as a tracking loss.
 
@@ -112,7 +115,7 @@ class KeyframeSelector:
     """
 
     def __init__(self, *, min_motion: float, max_motion: float, min_track_fraction: float,
-                 max_window: int, max_corners: int) -> None:
+                 max_window: int, max_corners: int, window_sharpness: float = 0.8) -> None:
         if not 0 < min_motion < max_motion:
             raise ValueError(f"need 0 < min_motion < max_motion, got {min_motion}, {max_motion}")
         self.min_motion = min_motion
@@ -120,6 +123,7 @@ class KeyframeSelector:
         self.min_track_fraction = min_track_fraction
         self.max_window = max(1, max_window)
         self.max_corners = max_corners
+        self.window_sharpness = window_sharpness
         self.keys: list[FrameScore] = []
         self.tracking_losses = 0
         self._tracker: _Tracker | None = None
@@ -178,7 +182,8 @@ class KeyframeSelector:
 
     def _close_window(self, pending: deque) -> None:
         candidates = [i for i, (s, _) in enumerate(self._window) if s.motion >= self.min_motion]
-        best = max(candidates, key=lambda i: self._window[i][0].sharpness)
+        sharpest = max(self._window[i][0].sharpness for i in candidates)
+        best = next(i for i in candidates if self._window[i][0].sharpness >= self.window_sharpness * sharpest)
         rest = self._window[best + 1:]
         self._set_key(*self._window[best])
         # Frames after the new key must be measured again, relative to it, in order, ahead of
@@ -303,7 +308,7 @@ def _select(info: "C.SourceInfo", cfg: "C.CaptureConfig",
     selector = KeyframeSelector(min_motion=cfg.min_motion, max_motion=cfg.max_motion,
                                 min_track_fraction=cfg.min_track_fraction,
                                 max_window=max(2, round(cfg.max_window_s * fps)),
-                                max_corners=cfg.max_corners)
+                                max_corners=cfg.max_corners, window_sharpness=cfg.window_sharpness)
     cap, decoded, blank, sharp = _open(info.path), 0, [], []
     try:
         while True:

@@ -33,7 +33,6 @@ import torch
 from torch import nn
 
 PRIMES = (1, 2654435761, 805459861)
-_CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
 
 
 def level_resolutions(num_levels: int, base_res: int, max_res: int) -> list[int]:
@@ -75,14 +74,22 @@ class HashGridEncoding(nn.Module):
     def out_dim(self) -> int:
         return self.num_levels * self.features_per_level
 
-    def corner_indices(self, corners: torch.Tensor) -> torch.Tensor:
-        """Table rows of integer lattice corners (n, L, 8, 3) -> (n, L, 8), all levels at once."""
-        stride = self._res + 1  # (L,)
-        dense_idx = corners[..., 0] + corners[..., 1] * stride[:, None] + corners[..., 2] * (stride * stride)[:, None]
-        hashed = (corners[..., 0] * PRIMES[0]) ^ (corners[..., 1] * PRIMES[1]) ^ (corners[..., 2] * PRIMES[2])
+    def corner_indices(self, base: torch.Tensor) -> torch.Tensor:
+        """Table rows (n, L, 8) of the 8 corners of lattice cells ``base`` (n, L, 3) int64.
+
+        Corner c = dx + 2 dy + 4 dz. Built from per-axis terms by outer sums/xors, so no
+        (n, L, 8, 3) int64 corner tensor is materialised (3x the memory of the indices).
+        """
+        n = base.shape[0]
+        one = torch.tensor([0, 1], dtype=base.dtype, device=base.device)
+        cx, cy, cz = (base[..., a, None] + one for a in range(3))  # each (n, L, 2)
+        stride = (self._res + 1)[None, :, None, None, None]
+        dense = cz[..., :, None, None] * (stride * stride) + cy[..., None, :, None] * stride + cx[..., None, None, :]
+        hashed = ((cz * PRIMES[2])[..., :, None, None] ^ (cy * PRIMES[1])[..., None, :, None]
+                  ^ (cx * PRIMES[0])[..., None, None, :])
         hashed = hashed & (self.table_size - 1)
-        idx = torch.where(self._dense[:, None], dense_idx, hashed)
-        return idx + self._offsets[:, None]
+        idx = torch.where(self._dense[None, :, None, None, None], dense, hashed)
+        return idx.reshape(n, self.num_levels, 8) + self._offsets[None, :, None]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 2 or x.shape[-1] != 3:
@@ -92,13 +99,15 @@ class HashGridEncoding(nn.Module):
         # clamp so x = 1 uses the last cell with frac 1 (corner N exists, N + 1 does not)
         base = torch.minimum(torch.floor(scaled).long(), (self._res - 1)[None, :, None])
         frac = scaled - base.to(x.dtype)  # (n, L, 3), carries the gradient to x
-        corners = base[:, :, None, :] + _CORNERS.to(x.device)[None, None]  # (n, L, 8, 3)
-        idx = self.corner_indices(corners)  # (n, L, 8)
-        bits = _CORNERS.to(x.device, x.dtype)  # (8, 3)
-        f = frac[:, :, None, :]
-        w = torch.prod(bits * f + (1 - bits) * (1 - f), dim=-1)  # (n, L, 8)
-        feats = nn.functional.embedding(idx, self.table)  # (n, L, 8, F)
-        out = torch.sum(feats * w[..., None], dim=2)  # (n, L, F)
+        idx = self.corner_indices(base)  # (n, L, 8)
+        # per-axis weights (1 - f, f), combined by outer product in corner order c = x + 2y + 4z
+        wa = torch.stack([1 - frac, frac], dim=-1)  # (n, L, 3, 2)
+        w = (wa[:, :, 2, :, None, None] * wa[:, :, 1, None, :, None] * wa[:, :, 0, None, None, :])
+        w = w.reshape(x.shape[0], self.num_levels, 1, 8)
+        # index_select, not embedding: its backward (index_add) was 3-4x faster than
+        # embedding_dense_backward in a one-off probe here (not yet a shipped bench: confirm there)
+        feats = torch.index_select(self.table, 0, idx.reshape(-1)).view(*idx.shape, self.features_per_level)
+        out = torch.matmul(w, feats)  # (n, L, 1, F): the weighted sum without an (n, L, 8, F) product
         return out.reshape(x.shape[0], self.out_dim)
 
 

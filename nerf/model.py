@@ -66,6 +66,8 @@ class NerfactoModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         s = cfg.sampler
+        if cfg.background_color == "random":  # needs images with alpha; none of our inputs have it yet
+            raise ValueError("background_color 'random' is not implemented; use last_sample, black or white")
         if len(s.num_proposal_samples_per_ray) != s.num_proposal_iterations:
             raise ValueError("num_proposal_samples_per_ray needs one entry per proposal iteration")
         self.field = NerfactoField(cfg.field, num_images, cfg.scene_contraction, aabb)
@@ -119,8 +121,7 @@ class NerfactoModel(nn.Module):
         sigma, rgb = self.field(samples.positions(), samples.directions(), cams)
         weights = render_weights(sigma, samples.deltas)
         out = RenderOutputs(
-            rgb=render_rgb(rgb, weights, self.cfg.background_color if self.cfg.background_color != "random"
-                           else "last_sample"),
+            rgb=render_rgb(rgb, weights, self.cfg.background_color),
             accumulation=render_accumulation(weights),
             depth=render_median_depth(weights, samples.midpoints),
             expected_depth=render_expected_depth(weights, samples.midpoints))
@@ -139,3 +140,20 @@ class NerfactoModel(nn.Module):
         dist = lc.distortion_loss_mult * distortion_loss(out.weights_list[-1], out.bins_list[-1])
         cam = self.camera_opt.regularizer() if self.camera_opt.mode != "off" else zero
         return LossTerms(l_rgb, inter, dist, cam)
+
+
+@torch.no_grad()
+def render_in_chunks(model: NerfactoModel, rays: RayBundle, chunk: int | None = None) -> RenderOutputs:
+    """Eval-mode render of any number of rays, ``chunk`` rays at a time (default: the config's
+    eval_num_rays_per_chunk) so memory stays bounded; identical to one big call (tested).
+    The caller's train/eval mode is restored afterwards."""
+    chunk = chunk or model.cfg.eval_num_rays_per_chunk
+    was_training = model.training
+    model.eval()
+    try:
+        parts = [model(rays[i:i + chunk]) for i in range(0, len(rays), chunk)]
+    finally:
+        model.train(was_training)
+    return RenderOutputs(rgb=torch.cat([p.rgb for p in parts]), accumulation=torch.cat([p.accumulation for p in parts]),
+                         depth=torch.cat([p.depth for p in parts]),
+                         expected_depth=torch.cat([p.expected_depth for p in parts]))

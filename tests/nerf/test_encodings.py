@@ -68,10 +68,13 @@ def test_dense_level_reproduces_a_linear_function_exactly() -> None:
 
 def test_hash_index_uses_instant_ngp_primes() -> None:
     enc = HashGridEncoding(num_levels=1, features_per_level=1, log2_hashmap_size=4, base_res=64, max_res=64)
-    corner = torch.tensor([3, 5, 7]).view(1, 1, 1, 3)
-    # (3 * 1) ^ (5 * 2654435761) ^ (7 * 805459861) mod 16, computed with Python ints
-    expected = (3 ^ (5 * 2654435761) ^ (7 * 805459861)) % 16
-    assert int(enc.corner_indices(corner)) == expected
+    assert enc.dense_levels == [False]
+    idx = enc.corner_indices(torch.tensor([3, 5, 7]).view(1, 1, 3))[0, 0]
+    # corner c = dx + 2 dy + 4 dz of cell (3, 5, 7): ((3+dx) * 1) ^ ((5+dy) * 2654435761) ^ ((7+dz) * 805459861)
+    # mod 16, computed with Python ints
+    expected = [((3 + (c & 1)) ^ ((5 + (c >> 1 & 1)) * 2654435761) ^ ((7 + (c >> 2 & 1)) * 805459861)) % 16
+                for c in range(8)]
+    assert idx.tolist() == expected
 
 
 def test_bad_shape_raises_value_error() -> None:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from cloudstudio.nerf.config import HashGridConfig, NerfactoConfig, ProposalNetConfig
-from cloudstudio.nerf.model import NerfactoModel, anneal_value
+from cloudstudio.nerf.model import NerfactoModel, anneal_value, render_in_chunks
 
 
 def _tiny_cfg() -> NerfactoConfig:
@@ -84,3 +85,23 @@ def test_two_training_steps_on_64_rays_reduce_the_loss() -> None:
         model.after_step(step)
     after = eval_loss()
     assert after < 0.9 * before
+
+
+def test_chunked_render_equals_one_call() -> None:
+    torch.manual_seed(3)
+    model = NerfactoModel(_tiny_cfg(), num_images=2)
+    rays = _rays(model, 50)
+    whole = render_in_chunks(model, rays, chunk=1000)
+    parts = render_in_chunks(model, rays, chunk=7)  # 7 does not divide 50: a ragged last chunk
+    assert model.training  # mode restored
+    for a, b in ((whole.rgb, parts.rgb), (whole.depth, parts.depth), (whole.accumulation, parts.accumulation),
+                 (whole.expected_depth, parts.expected_depth)):
+        torch.testing.assert_close(a, b)
+    assert whole.rgb.shape == (50, 3)
+
+
+def test_random_background_is_refused_not_silently_replaced() -> None:
+    cfg = _tiny_cfg()
+    cfg.background_color = "random"
+    with pytest.raises(ValueError, match="random"):
+        NerfactoModel(cfg, num_images=1)
