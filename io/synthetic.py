@@ -44,8 +44,9 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from cloudstudio.io.cameras import Intrinsics
+from cloudstudio.io.synthetic_layouts import make_room, make_room_spec
 from cloudstudio.io.synthetic_room import (CLASSES, LAYOUTS, Room, RoomObject, RoomSpec, build_room,
-                                           make_room, make_room_spec, mesh_from_trimesh)
+                                           mesh_from_trimesh)
 
 __all__ = ["CLASSES", "LAYOUTS", "Room", "RoomSpec", "make_room", "make_room_spec", "build_room",
            "default_intrinsics", "look_at", "camera_path", "RenderedViews", "iter_render", "render_views",

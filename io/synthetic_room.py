@@ -19,19 +19,19 @@ Everything is deterministic in ``RoomSpec.seed``: the same spec gives the same b
 
 from __future__ import annotations
 
-import colorsys
 import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from cloudstudio.io.synthetic_textures import PX_PER_M, procedural_texture
+
 CLASSES: dict[int, str] = {0: "void", 1: "floor", 2: "wall", 3: "ceiling", 4: "table", 5: "chair",
                            6: "sofa", 7: "shelf", 8: "lamp", 9: "object"}
 CLASS_IDS: dict[str, int] = {name: i for i, name in CLASSES.items()}
 LAYOUTS = ("living", "bedroom", "touching", "table_top", "chair_under_table", "shelf_wall", "empty")
 KIND_CLASS = {"table": 4, "chair": 5, "sofa": 6, "shelf": 7, "lamp": 8, "box": 9, "cup": 9}
-PX_PER_M = 320.0  # ~3 mm texels: about one screen pixel at 2.5 m for 640 px and 70 deg
 _LIGHTS = ((np.array([0.35, 0.45, 0.82]), 0.32), (np.array([-0.6, -0.7, 0.38]), 0.16))
 _AMBIENT = 0.55
 
@@ -271,82 +271,6 @@ def _mesh_from_charts(charts, rng: np.random.Generator, style: dict[str, float] 
 
 # ---------------------------------------------------------------- textures
 
-def _palette(rng: np.random.Generator, hue: float, sat: float, val: float) -> np.ndarray:
-    """(6, 3) float RGB in [0, 255]: base, variant, accent, complement, dark, light."""
-    hsv = [(hue, sat, val), (hue + 0.04, sat * 0.8, val * 0.8), (hue + rng.uniform(0.15, 0.35), 0.7, 0.85),
-           (hue + 0.5, 0.6, 0.7), (hue, 0.5, 0.18), (hue, 0.08, 0.97)]
-    return np.array([colorsys.hsv_to_rgb(h % 1.0, min(s, 1), min(v, 1)) for h, s, v in hsv]) * 255
-
-
-def procedural_texture(h: int, w: int, rng: np.random.Generator, style: dict[str, float],
-                       ppm: float = PX_PER_M) -> np.ndarray:
-    """(h, w, 3) uint8 SIFT-rich texture at ``ppm`` texels per metre (feature sizes are in metres);
-    ``style``: hue, sat, val, density (blobs per m^2 relative to 1.0)."""
-    import cv2
-
-    pal = _palette(rng, style["hue"], style["sat"], style["val"])
-
-    def noise(cell_m: float) -> np.ndarray:
-        c = max(cell_m * ppm, 2.0)
-        g = rng.random((int(h / c) + 2, int(w / c) + 2), dtype=np.float32)
-        return cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
-
-    mix = noise(0.6)[..., None]
-    bright = 0.85 + 0.5 * (noise(0.2) - 0.5) + 0.35 * (noise(0.05) - 0.5) + 0.2 * (noise(0.015) - 0.5)
-    pal32 = pal.astype(np.float32)
-    img = (pal32[0] + (pal32[1] - pal32[0]) * mix) * bright[..., None]
-    img = np.clip(img, 0, 255, out=img).astype(np.uint8)
-    area = h * w / ppm**2
-    d = style.get("density", 1.0)
-    _draw_blobs(img, rng, pal, int(area * 160 * d) + 3, ppm)
-    _draw_strokes(img, rng, pal, int(area * 30 * d) + 1, ppm)
-    _draw_checkers(img, rng, pal, int(area * 3 * d) + 1, ppm)
-    return img
-
-
-def _colours(rng: np.random.Generator, pal: np.ndarray, n: int) -> list[tuple[int, int, int]]:
-    c = pal[rng.integers(len(pal), size=n)] * rng.uniform(0.75, 1.15, (n, 1)) + rng.normal(0, 12, (n, 3))
-    return [tuple(v) for v in np.clip(c, 0, 255).astype(int).tolist()]
-
-
-def _draw_blobs(img, rng, pal, n, ppm) -> None:
-    import cv2
-
-    h, w = img.shape[:2]
-    xy = rng.random((n, 2)) * [w, h]
-    axes = np.exp(rng.uniform(np.log(0.005), np.log(0.05), (n, 2))) * ppm
-    ang = rng.uniform(0, 180, n)
-    cols = _colours(rng, pal, n)
-    xy, axes = xy.astype(int).tolist(), np.maximum(axes, 1).astype(int).tolist()
-    for i in range(n):
-        cv2.ellipse(img, xy[i], axes[i], float(ang[i]), 0, 360, cols[i], -1, cv2.LINE_AA)
-
-
-def _draw_strokes(img, rng, pal, n, ppm) -> None:
-    import cv2
-
-    h, w = img.shape[:2]
-    for _ in range(n):
-        steps = rng.normal(0, 0.04 * ppm, (int(rng.integers(3, 7)), 2))
-        pts = (rng.random(2) * [w, h] + np.cumsum(steps, 0)).astype(np.int32)
-        thick = max(1, int(rng.uniform(0.003, 0.012) * ppm))
-        cv2.polylines(img, [pts], False, _colours(rng, pal, 1)[0], thick, cv2.LINE_AA)
-
-
-def _draw_checkers(img, rng, pal, n, ppm) -> None:
-    import cv2
-
-    h, w = img.shape[:2]
-    for _ in range(n):
-        k, cell = int(rng.integers(3, 6)), max(2, int(rng.uniform(0.015, 0.04) * ppm))
-        x0, y0 = int(rng.integers(0, max(1, w - k * cell))), int(rng.integers(0, max(1, h - k * cell)))
-        a, b = _colours(rng, pal[4:5], 1)[0], _colours(rng, pal[5:], 1)[0]
-        for i in range(k):
-            for j in range(k):
-                p = (x0 + i * cell, y0 + j * cell)
-                cv2.rectangle(img, p, (p[0] + cell - 1, p[1] + cell - 1), a if (i + j) % 2 else b, -1)
-
-
 def mesh_from_trimesh(mesh, seed: int, object_id: int, ppm: float = PX_PER_M) -> ObjectMesh:
     """Render mesh of a user trimesh (its own frame): unwelded, per-face planar UVs in metres into
     one procedural texture, or its vertex colours when it has them."""
@@ -480,94 +404,3 @@ def build_room(spec: RoomSpec, textured: bool = True) -> Room:
 
 
 # ---------------------------------------------------------------- layouts
-
-def _table(rng, name, x, y, w=(1.1, 1.4), d=(0.7, 0.9), h=(0.72, 0.78)) -> FurnitureItem:
-    return FurnitureItem("table", name, x, y, 0.0, 0.0,
-                         {"w": rng.uniform(*w), "d": rng.uniform(*d), "h": rng.uniform(*h)})
-
-
-def _chair(name, x, y, yaw) -> FurnitureItem:
-    dims = {"w": 0.46, "d": 0.46, "seat_h": 0.46, "back_h": 0.42}
-    return FurnitureItem("chair", name, x, y, yaw, 0.0, dims)
-
-
-def _on_table(rng, table: FurnitureItem, kinds: str) -> list[FurnitureItem]:
-    """Small objects standing on ``table`` (bottom at the table top), spread along its length."""
-    p, out = table.params, []
-    for i, k in enumerate(kinds):
-        x = table.x + (i + 0.5 - len(kinds) / 2) * p["w"] * 0.8 / len(kinds)
-        y = table.y + rng.uniform(-0.2, 0.2) * p["d"]
-        prm = ({"w": rng.uniform(0.12, 0.25), "d": rng.uniform(0.1, 0.18), "h": rng.uniform(0.08, 0.2)}
-               if k == "b" else {"r": rng.uniform(0.04, 0.06), "h": rng.uniform(0.09, 0.13)})
-        out.append(FurnitureItem("box" if k == "b" else "cup", f"{'box' if k == 'b' else 'cup'}_{i}",
-                                 x, y, float(rng.uniform(-30, 30)), p["h"], prm))
-    return out
-
-
-def _sofa(rng, name, x, y, yaw) -> FurnitureItem:
-    return FurnitureItem("sofa", name, x, y, yaw, 0.0, {"w": rng.uniform(1.8, 2.1), "d": 0.9, "h": 0.82})
-
-
-def _shelf(seed, name, x, y, yaw) -> FurnitureItem:
-    return FurnitureItem("shelf", name, x, y, yaw, 0.0, {"w": 1.0, "d": 0.35, "h": 1.9, "books_seed": seed})
-
-
-def _lamp(name, x, y) -> FurnitureItem:
-    return FurnitureItem("lamp", name, x, y, 0.0, 0.0, {"h": 1.6})
-
-
-def make_room_spec(seed: int, layout: str = "living") -> RoomSpec:
-    """Furniture arrangement for ``layout`` (see LAYOUTS), jittered by ``seed``.
-
-    living: table + 2 chairs + box & cup on the table, sofa on the north wall, shelf on the west
-    wall, lamp in a corner. bedroom: desk on a wall with chair and 3 objects, shelf, sofa, lamp.
-    touching: a side table in contact with the sofa's arm (AABBs touch). table_top: 4 objects
-    standing on a table. chair_under_table: a chair pushed 0.2 m under a table. shelf_wall: a
-    shelf whose back touches the north wall. empty: no furniture.
-    """
-    if layout not in LAYOUTS:
-        raise ValueError(f"unknown layout {layout!r}; choose one of {LAYOUTS}")
-    rng = np.random.default_rng([seed, 7])
-    big = layout in ("living", "bedroom")
-    W, D = ((rng.uniform(5.6, 6.4), rng.uniform(4.6, 5.2)) if big
-            else (rng.uniform(4.6, 5.0), rng.uniform(4.2, 4.6)))
-    H = rng.uniform(2.5, 2.8)
-    items: list[FurnitureItem] = []
-    if layout == "living":
-        t = _table(rng, "table", rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15))
-        off = t.params["w"] / 2 + 0.3
-        items = [t, _chair("chair_east", t.x + off, t.y, 90.0), _chair("chair_west", t.x - off, t.y, -90.0)]
-        items += _on_table(rng, t, "bc")
-        items += [_sofa(rng, "sofa", rng.uniform(-0.8, 0.4), D / 2 - 0.45, 180.0),
-                  _shelf(seed, "shelf", -W / 2 + 0.175, rng.uniform(-0.8, 0.8), -90.0),
-                  _lamp("lamp", W / 2 - 0.35, D / 2 - 0.35)]
-    elif layout == "bedroom":
-        t = _table(rng, "desk", rng.uniform(-0.6, 0.2), 0.0, d=(0.6, 0.6))
-        t.y = -D / 2 + t.params["d"] / 2
-        items = [t, _chair("chair", t.x, t.y + t.params["d"] / 2 + 0.2, 180.0)] + _on_table(rng, t, "bcb")
-        items += [_shelf(seed, "shelf", W / 2 - 0.175, rng.uniform(-0.6, 0.6), 90.0),
-                  _sofa(rng, "sofa", rng.uniform(-0.6, 0.6), D / 2 - 0.45, 180.0),
-                  _lamp("lamp", -W / 2 + 0.35, D / 2 - 0.35)]
-    elif layout == "touching":
-        s = _sofa(rng, "sofa", rng.uniform(-0.5, 0.0), rng.uniform(-0.2, 0.2), 0.0)
-        side = FurnitureItem("table", "side_table", s.x + s.params["w"] / 2 + 0.25, s.y, 0.0, 0.0,
-                             {"w": 0.5, "d": 0.5, "h": 0.55})
-        items = [s, side] + _on_table(rng, side, "c") + [_lamp("lamp", W / 2 - 0.35, D / 2 - 0.35)]
-    elif layout == "table_top":
-        t = _table(rng, "table", rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), w=(1.3, 1.5))
-        items = [t] + _on_table(rng, t, "bcbc")
-    elif layout == "chair_under_table":
-        t = _table(rng, "table", rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), w=(1.2, 1.4))
-        under = t.y - t.params["d"] / 2 - 0.23 + 0.2  # chair depth 0.46: front 0.2 m under the top
-        items = [t, _chair("chair_under", t.x, under, 0.0),
-                 _chair("chair_out", t.x + 0.2, t.y + t.params["d"] / 2 + 0.5, 180.0)]
-    elif layout == "shelf_wall":
-        items = [_shelf(seed, "shelf", rng.uniform(-1.0, 1.0), D / 2 - 0.175, 180.0),
-                 _table(rng, "table", rng.uniform(-0.3, 0.3), rng.uniform(-0.5, -0.2)),
-                 _lamp("lamp", -W / 2 + 0.35, -D / 2 + 0.35)]
-    return RoomSpec(float(W), float(D), float(H), int(seed), layout, items)
-
-
-def make_room(seed: int, layout: str = "living", texels_per_m: float = PX_PER_M) -> Room:
-    """Build the room of ``make_room_spec(seed, layout)`` (geometry + textures)."""
-    return build_room(replace(make_room_spec(seed, layout), texels_per_m=texels_per_m))

@@ -306,6 +306,7 @@ class HostMachine(MachineBase):
                            CloseConnection(slot.peer))
         self._cancel_all_timers()
         self.slots.clear()
+        self.leader = self.name  # nobody else is left to hold control
         self._emit(Notify("session_ended"))
 
     # ---------------------------------------------------------------- slot actions

@@ -35,7 +35,7 @@ from .machines import (CancelTimer, CloseConnection, Connected, GrantTo, Join, L
                        Lost, Reconnect, SceneReady, SendTo, Broadcast, SessionConfig, Share,
                        StartTimer, Stop, TakeControl, TimerFired, decode_event)
 from .package import PackageError, unpack_scene
-from .signalling import Signal, SignallingError, WormholeLink, WrongCodeError
+from .signalling import BadSignal, Signal, SignallingError, WormholeLink, WrongCodeError
 from .transport import PeerLink, TransportConfig
 from .viewer_machine import ViewerMachine
 
@@ -203,11 +203,12 @@ class HostSession:
         while True:
             try:
                 sig = await wh.receive()
-            except SignallingError as exc:
-                log.info("invitation %s: %s", wh.code, exc)
-                if "wormhole closed" in str(exc) or not str(exc):
-                    return
+            except BadSignal as exc:
+                log.warning("invitation %s: %s", wh.code, exc)
                 continue
+            except (SignallingError, WrongCodeError) as exc:
+                log.info("invitation %s ended: %s", wh.code, exc)
+                return
             if sig.kind == "offer":
                 self.offers_received += 1
                 await self._answer(wh, sig)

@@ -179,6 +179,14 @@ class PeerLink:
             self._lost = True
         await self.pc.close()
 
+    def sever(self) -> None:
+        """Test hook: cut this link like a pulled cable (drop every datagram both ways, send
+        no close); both sides must notice through their liveness timeouts."""
+        conn = self._ice()
+        for proto in list(getattr(conn, "_protocols", ())):
+            proto.datagram_received = lambda data, addr: None
+            proto.transport.sendto = lambda *args, **kw: None
+
     def _ice(self):
         """aioice's Connection under the SCTP transport (None before negotiation)."""
         sctp = self.pc.sctp

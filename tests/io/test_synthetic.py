@@ -16,7 +16,8 @@ from cloudstudio.io.cameras import project
 from cloudstudio.io.synthetic import (Add, Move, Remove, apply_edit, backproject, camera_path,
                                       default_intrinsics, named_scene, render_edited, render_views,
                                       room_from_gt, write_scene)
-from cloudstudio.io.synthetic_room import CLASSES, LAYOUTS, furniture_parts, make_room, make_room_spec
+from cloudstudio.io.synthetic_layouts import make_room, make_room_spec
+from cloudstudio.io.synthetic_room import CLASSES, LAYOUTS, furniture_parts
 
 
 FAST_TEXELS = 100.0
