@@ -200,9 +200,9 @@ def test_wrong_code_rejected_fast_with_no_data(tmp_path: Path) -> None:
         # the burned code cannot be used afterwards, even with the right words
         late = ViewerSession(code, name="late", mailbox_url=mailbox.url, transport=LOOPBACK,
                              cache=SceneCache(tmp_path / "c2"), out_dir=tmp_path / "o2")
-        with pytest.raises(Exception) as info:
+        with pytest.raises(asyncio.TimeoutError):  # nobody holds that nameplate any more
             await late.join(verify_timeout_s=1.0)
-        print("late join:", repr(info.value))
+        assert host.offers_received == 0
         await host.stop()
         await mailbox.stop()
 
@@ -219,3 +219,36 @@ def test_signal_decoding_rejects_junk() -> None:
                  b'{"attempt": 1, "kind": "bye", "sdp": "x"}', b" " * 70_000):
         with pytest.raises(BadSignal):
             Signal.decode(junk)
+
+
+def test_bench_session_writes_the_keys(tmp_path: Path) -> None:
+    import argparse
+    from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="command")
+    add_parsers(sub)
+    bsub = sub.add_parser("bench").add_subparsers(dest="suite", required=True)
+    add_bench_parser(bsub)
+    out = tmp_path / "s.json"
+    args = parser.parse_args(["bench", "session", "--viewers", "2", "--seconds", "1",
+                              "--scene-mb", "0.5", "--json", str(out)])
+    assert args.func(args) == 0
+    rec = json.loads(out.read_text())
+    assert list(rec) == ["viewers", "join_seconds", "pose_latency_ms_p50",
+                         "pose_latency_ms_p99", "scene_mb_per_s", "rejoin_seconds",
+                         "lost_control_messages"]
+    assert rec["viewers"] == 2 and rec["lost_control_messages"] == 0
+    assert 0 < rec["pose_latency_ms_p50"] <= rec["pose_latency_ms_p99"] < 100  # loose: shared CPU
+    assert 0 < rec["join_seconds"] < 10 and 0 < rec["rejoin_seconds"] < 10
+    assert rec["scene_mb_per_s"] > 0
+
+    join = parser.parse_args(["join", "7-guitar-sunset", "--out", str(tmp_path / "o"),
+                              "--follow-log", "f.jsonl", "--ice", "none", "--loopback"])
+    assert (join.code, join.follow_log, join.loopback) == ("7-guitar-sunset", "f.jsonl", True)
+    from cloudstudio.editor.session.cli_commands import _ice_servers
+    from cloudstudio.editor.session.transport import IceServer
+    assert _ice_servers(["none"]) == ()
+    assert _ice_servers(["turn:10.0.0.1:3478?user=u&password=p"]) == (
+        IceServer("turn:10.0.0.1:3478", "u", "p"),)
+    host = parser.parse_args(["host", "proj", "--mailbox", "ws://127.0.0.1:1/v1"])
+    assert host.project == "proj" and host.mailbox == "ws://127.0.0.1:1/v1"

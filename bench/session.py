@@ -1,0 +1,186 @@
+"""`cloudstudio bench session`: join time, pose latency, scene throughput, rejoin, control loss.
+
+Everything runs in ONE process and ONE asyncio loop on loopback: a local mailbox server on
+127.0.0.1, a host and N viewers, ICE with no servers and 127.0.0.1 host candidates only (no link
+delay is added: these are the protocol's and the stack's own costs, on this machine's shared
+cores; the host's figures include the viewers' work, since they share the process).
+
+Figures (JSON keys, kept exactly): viewers; join_seconds = the slowest viewer's time from the
+code entered (ViewerSession.join) to its first mirrored pose, viewers joining one after another
+as invitations are used; pose_latency_ms_p50 / _p99 = host send (perf_counter, before the
+Broadcast) to ShowPose at each viewer, over all viewers, while the host streams at 60 Hz for
+`--seconds`; scene_mb_per_s = the first viewer's scene package (random, incompressible,
+`--scene-mb` MB in a real package) from its first SceneProgress to SceneReady, in 10^6 bytes / s (the other
+viewers hold it in their cache, as on a rejoin); rejoin_seconds = one viewer's link cut (both
+directions, no close sent) to its next mirrored pose; lost_control_messages = epochs of a
+control churn (host hands control to each viewer and back, during streaming) that some viewer
+never saw as LeaderChanged. Extra figures (host CPU of the process, poses shown / sent) are
+printed, not written.
+
+--nat cone|symmetric needs the network-namespace lab, which is not built yet: it exits with a
+message rather than measuring loopback under a NAT label.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+KEYS = ("viewers", "join_seconds", "pose_latency_ms_p50", "pose_latency_ms_p99",
+        "scene_mb_per_s", "rejoin_seconds", "lost_control_messages")
+
+
+def _percentile(values: list[float], q: float) -> float:
+    import numpy as np
+    return float(np.percentile(np.asarray(values, float), q)) if values else float("nan")
+
+
+def _pose(x: float):
+    from cloudstudio.editor.session import codec
+    return codec.Pose(0, 0, 0, (x, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 500.0, 500.0, 320.0, 240.0,
+                      640, 480)
+
+
+async def _wait(cond, timeout_s: float, what: str) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout_s:
+            raise RuntimeError(f"bench: timed out waiting for {what}")
+        await asyncio.sleep(0.005)
+
+
+async def run_bench(n_viewers: int, seconds: float, scene_mb: float, work: Path) -> dict:
+    from cloudstudio.editor.session.machines import (BytesScene, LeaderChanged, SceneProgress,
+                                                     SceneReady, ShowPose)
+    from cloudstudio.editor.session.runtime import HostSession, SceneCache, ViewerSession
+    from cloudstudio.editor.session.signalling import LocalMailbox
+    from cloudstudio.editor.session.transport import TransportConfig
+
+    transport = TransportConfig(ice_servers=(), host_addresses=("127.0.0.1",))
+    from cloudstudio.editor.session.package import pack_scene
+    proj = work / "project"
+    (proj / "model").mkdir(parents=True)
+    (proj / "project.json").write_text('{"schema": 1}')
+    (proj / "model" / "field.pt").write_bytes(os.urandom(int(scene_mb * 1e6)))
+    scene = BytesScene(pack_scene(proj), "bench")
+    mailbox = await LocalMailbox().start()
+    sent_at: dict[int, float] = {}
+    latencies: list[float] = []
+    leader_seen: list[set[int]] = [set() for _ in range(n_viewers)]
+    shown = [0] * n_viewers
+    scene_t: dict[str, float] = {}
+
+    def viewer_log(i: int):
+        def on(e):
+            now = time.perf_counter()
+            if isinstance(e, ShowPose):
+                shown[i] += 1
+                if e.pose.epoch == 1 and e.pose.seq in sent_at:
+                    latencies.append((now - sent_at[e.pose.seq]) * 1e3)
+            elif isinstance(e, LeaderChanged):
+                leader_seen[i].add(e.epoch)
+            elif i == 0 and isinstance(e, SceneProgress):
+                scene_t.setdefault("start", now)
+            elif i == 0 and isinstance(e, SceneReady):
+                scene_t["end"] = now
+        return on
+
+    host = HostSession(scene, mailbox_url=mailbox.url, transport=transport)
+    host.start()
+    stop = asyncio.Event()
+
+    async def stream() -> None:
+        x, period = 0.0, 1 / 60
+        next_t = time.perf_counter()
+        while not stop.is_set():
+            x += 0.001
+            if host.machine.leader == host.machine.name:
+                t = time.perf_counter()
+                host.local_pose(_pose(x))
+                sent_at[host.machine._seq] = t
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+
+    streamer = asyncio.ensure_future(stream())
+    viewers, joins = [], []
+    shared_cache = SceneCache(work / "cache-shared")
+    for i in range(n_viewers):
+        code = await host.invite()
+        cache = SceneCache(work / "cache-first") if i == 0 else shared_cache
+        v = ViewerSession(code, name=f"viewer{i + 1}", mailbox_url=mailbox.url,
+                          transport=transport, cache=cache, out_dir=work / f"out{i}",
+                          on_effect=viewer_log(i))
+        viewers.append(v)
+        t0 = time.perf_counter()
+        await v.join()
+        await _wait(lambda i=i: shown[i] > 0, 60.0, f"viewer{i + 1}'s first pose")
+        joins.append(time.perf_counter() - t0)
+        if i == 0:
+            shared_cache.put(scene.sha256, scene.data)
+    latencies.clear()
+    shown_before, sent_before = sum(shown), len(sent_at)
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    await asyncio.sleep(seconds)
+    cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    delivered = (sum(shown) - shown_before) / max(1, (len(sent_at) - sent_before) * n_viewers)
+    lat = list(latencies)
+
+    churn: set[int] = set()
+    for v in viewers:
+        host.grant_to(v.machine.name)
+        churn.add(host.machine.epoch)
+        await asyncio.sleep(0.05)
+        host.take_control()
+        churn.add(host.machine.epoch)
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(1.0)
+    lost = sum(len(churn - seen) for seen in leader_seen)
+
+    victim = n_viewers - 1
+    before = shown[victim]
+    viewers[victim].current_link().sever()
+    t_cut = time.perf_counter()
+    # a pose already in flight may still land: wait for the machine to notice first
+    await _wait(lambda: viewers[victim].machine.state.value != "following", 20.0, "the drop")
+    before = shown[victim]
+    await _wait(lambda: shown[victim] > before, 30.0, "the rejoined viewer's next pose")
+    rejoin = time.perf_counter() - t_cut
+
+    stop.set()
+    await streamer
+    await host.stop()
+    for v in viewers:
+        await v.leave()
+    await mailbox.stop()
+    mb_s = scene.size_bytes / 1e6 / (scene_t["end"] - scene_t["start"]) if "end" in scene_t \
+        else 0.0
+    print(f"host process CPU {100 * cpu:.0f}% of one core (host + {n_viewers} viewers), "
+          f"poses shown/sent {delivered:.4f}, joins {[round(j, 3) for j in joins]}",
+          file=sys.stderr)
+    return {"viewers": n_viewers, "join_seconds": round(max(joins), 4),
+            "pose_latency_ms_p50": round(_percentile(lat, 50), 3),
+            "pose_latency_ms_p99": round(_percentile(lat, 99), 3),
+            "scene_mb_per_s": round(mb_s, 3), "rejoin_seconds": round(rejoin, 3),
+            "lost_control_messages": lost}
+
+
+def main(args) -> int:
+    if getattr(args, "nat", None):
+        from cloudstudio.io.errors import InputError
+        raise InputError(f"--nat {args.nat}: the network-namespace NAT lab is not built yet.",
+                         "Run without --nat for the loopback figures.")
+    with tempfile.TemporaryDirectory(prefix="cloudstudio-bench-session-") as tmp:
+        rec = asyncio.run(run_bench(args.viewers, args.seconds, args.scene_mb, Path(tmp)))
+    for k in KEYS:
+        print(f"{k:24s} {rec[k]}")
+    path = Path(args.json) if args.json else \
+        Path(__file__).resolve().parent / "results" / f"session-{args.viewers}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(rec, indent=2) + "\n")
+    print(f"wrote {path}", file=sys.stderr)
+    return 0

@@ -1,0 +1,262 @@
+// Multi-resolution hash grid (instant-ngp) on the CPU: forward, backward to the table and to
+// the positions. Same conventions and arithmetic as HashGridEncoding's torch path in
+// nerf/encodings.py, which is the reference (tests compare the two to 1e-6 / 1e-12):
+//   x (N,3) float32|float64 in [0,1] (clamped; NaN reads as 0 so a bad point cannot index
+//   outside the table), table (T,F) one shared table, level l at rows offsets[l]..,
+//   resolution res[l], dense[l] -> row i + j (N+1) + k (N+1)^2, else
+//   (i * 1) ^ (j * 2654435761) ^ (k * 805459861) in uint32, & (table_size - 1).
+//   Corner c = dx + 2 dy + 4 dz, weight (wz * wy) * wx (the torch path's product order).
+//   Output (N, L*F) level-major.
+// Parallelism (OpenMP, at::get_num_threads() threads; torch ships libgomp.so.1, the same
+// soname, so one OpenMP runtime is loaded):
+//   forward and the position gradient: over points;
+//   table gradient: over levels (levels own disjoint table rows, so no atomics and a
+//   deterministic sum), interleaved (static,1) so dense and hashed levels spread over threads;
+//   when there are >= 2x more threads than levels, each level is also split over point
+//   ranges into private buffers that are then added (still deterministic).
+#include <torch/extension.h>
+#include <omp.h>
+
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace {
+
+struct Levels {
+  std::vector<int64_t> offsets, res;
+  std::vector<uint8_t> dense;
+  uint32_t mask;
+  int64_t num() const { return static_cast<int64_t>(res.size()); }
+};
+
+template <typename scalar_t>
+struct Cell {
+  int64_t row[8];     // absolute table rows of the 8 corners
+  scalar_t w[8];      // trilinear weights
+  scalar_t f[3];      // fractional position in the cell
+  scalar_t wa[3][2];  // per-axis weights (1 - f, f)
+};
+
+template <typename scalar_t>
+inline void locate(const scalar_t* p, const Levels& lv, int64_t l, Cell<scalar_t>& c) {
+  const int64_t n = lv.res[l];
+  int64_t b[3];
+  for (int a = 0; a < 3; ++a) {
+    scalar_t v = p[a];
+    v = v > scalar_t(0) ? (v < scalar_t(1) ? v : scalar_t(1)) : scalar_t(0);  // NaN -> 0
+    const scalar_t s = v * static_cast<scalar_t>(n);
+    int64_t bi = static_cast<int64_t>(std::floor(s));
+    if (bi > n - 1) bi = n - 1;  // x = 1 uses the last cell with frac 1
+    b[a] = bi;
+    c.f[a] = s - static_cast<scalar_t>(bi);
+    c.wa[a][0] = scalar_t(1) - c.f[a];
+    c.wa[a][1] = c.f[a];
+  }
+  const int64_t off = lv.offsets[l];
+  if (lv.dense[l]) {
+    const int64_t s1 = n + 1, s2 = s1 * s1;
+    for (int k = 0; k < 8; ++k)
+      c.row[k] = off + (b[0] + (k & 1)) + (b[1] + (k >> 1 & 1)) * s1 + (b[2] + (k >> 2 & 1)) * s2;
+  } else {
+    for (int k = 0; k < 8; ++k) {
+      const uint32_t h = static_cast<uint32_t>(b[0] + (k & 1)) ^
+                         (static_cast<uint32_t>(b[1] + (k >> 1 & 1)) * 2654435761u) ^
+                         (static_cast<uint32_t>(b[2] + (k >> 2 & 1)) * 805459861u);
+      c.row[k] = off + static_cast<int64_t>(h & lv.mask);
+    }
+  }
+  for (int k = 0; k < 8; ++k)
+    c.w[k] = (c.wa[2][k >> 2 & 1] * c.wa[1][k >> 1 & 1]) * c.wa[0][k & 1];
+}
+
+// FC > 0: feature count known at compile time (unrolled); FC == 0: runtime F.
+template <typename scalar_t, int FC>
+void forward_impl(const scalar_t* x, const scalar_t* table, scalar_t* out, int64_t n_pts,
+                  int64_t F_rt, const Levels& lv) {
+  const int64_t F = FC > 0 ? FC : F_rt;
+  const int64_t L = lv.num();
+#pragma omp parallel for schedule(static) num_threads(at::get_num_threads())
+  for (int64_t i = 0; i < n_pts; ++i) {
+    Cell<scalar_t> c;
+    for (int64_t l = 0; l < L; ++l) {
+      locate(x + 3 * i, lv, l, c);
+      scalar_t* o = out + (i * L + l) * F;
+      for (int64_t f = 0; f < F; ++f) o[f] = scalar_t(0);
+      for (int k = 0; k < 8; ++k) {
+        const scalar_t* t = table + c.row[k] * F;
+        for (int64_t f = 0; f < F; ++f) o[f] += c.w[k] * t[f];
+      }
+    }
+  }
+}
+
+// d out / d x_a for one point and level, dotted with the incoming gradient g (F,).
+template <typename scalar_t, int FC>
+inline void point_grad(const Cell<scalar_t>& c, const scalar_t* table, const scalar_t* g,
+                       int64_t F, scalar_t res, scalar_t gx[3]) {
+  scalar_t dot[8];
+  for (int k = 0; k < 8; ++k) {
+    const scalar_t* t = table + c.row[k] * F;
+    scalar_t s = 0;
+    for (int64_t f = 0; f < (FC > 0 ? FC : F); ++f) s += t[f] * g[f];
+    dot[k] = s;
+  }
+  for (int a = 0; a < 3; ++a) {
+    const int b1 = (a + 1) % 3, b2 = (a + 2) % 3;
+    scalar_t s = 0;
+    for (int k = 0; k < 8; ++k) {
+      const scalar_t sign = (k >> a & 1) ? scalar_t(1) : scalar_t(-1);
+      s += sign * c.wa[b1][k >> b1 & 1] * c.wa[b2][k >> b2 & 1] * dot[k];
+    }
+    gx[a] += s * res;  // d frac / d x = N_l inside the clamp
+  }
+}
+
+template <typename scalar_t>
+inline bool inside(scalar_t v) { return v >= scalar_t(0) && v <= scalar_t(1); }  // clamp grad
+
+template <typename scalar_t, int FC>
+void grad_x_impl(const scalar_t* gout, const scalar_t* x, const scalar_t* table, scalar_t* gx,
+                 int64_t n_pts, int64_t F_rt, const Levels& lv) {
+  const int64_t F = FC > 0 ? FC : F_rt;
+  const int64_t L = lv.num();
+#pragma omp parallel for schedule(static) num_threads(at::get_num_threads())
+  for (int64_t i = 0; i < n_pts; ++i) {
+    Cell<scalar_t> c;
+    scalar_t acc[3] = {0, 0, 0};
+    for (int64_t l = 0; l < L; ++l) {
+      locate(x + 3 * i, lv, l, c);
+      point_grad<scalar_t, FC>(c, table, gout + (i * L + l) * F, F,
+                               static_cast<scalar_t>(lv.res[l]), acc);
+    }
+    for (int a = 0; a < 3; ++a) gx[3 * i + a] = inside(x[3 * i + a]) ? acc[a] : scalar_t(0);
+  }
+}
+
+// Scatter one level's contributions of points [p0, p1) into dst, whose row 0 is table row base.
+template <typename scalar_t, int FC>
+void scatter_level(const scalar_t* gout, const scalar_t* x, scalar_t* dst, int64_t base,
+                   int64_t p0, int64_t p1, int64_t F, const Levels& lv, int64_t l) {
+  const int64_t L = lv.num();
+  Cell<scalar_t> c;
+  for (int64_t i = p0; i < p1; ++i) {
+    locate(x + 3 * i, lv, l, c);
+    const scalar_t* g = gout + (i * L + l) * F;
+    for (int k = 0; k < 8; ++k) {
+      scalar_t* t = dst + (c.row[k] - base) * F;
+      for (int64_t f = 0; f < (FC > 0 ? FC : F); ++f) t[f] += c.w[k] * g[f];
+    }
+  }
+}
+
+template <typename scalar_t, int FC>
+void grad_table_impl(const scalar_t* gout, const scalar_t* x, scalar_t* gt, int64_t n_pts,
+                     int64_t F_rt, const Levels& lv, const std::vector<int64_t>& sizes) {
+  const int64_t F = FC > 0 ? FC : F_rt;
+  const int64_t L = lv.num();
+  const int threads = at::get_num_threads();
+  const int64_t parts = std::max<int64_t>(1, std::min<int64_t>(threads / L, n_pts / 4096));
+  if (parts == 1) {
+#pragma omp parallel for schedule(static, 1) num_threads(threads)
+    for (int64_t l = 0; l < L; ++l)
+      scatter_level<scalar_t, FC>(gout, x, gt + lv.offsets[l] * F, lv.offsets[l], 0, n_pts, F, lv, l);
+    return;
+  }
+  // Part 0 of each level writes the output, parts 1.. write private slices, added afterwards.
+  std::vector<int64_t> scratch_off(L * parts, 0);
+  int64_t total = 0;
+  for (int64_t l = 0; l < L; ++l)
+    for (int64_t p = 1; p < parts; ++p) { scratch_off[l * parts + p] = total; total += sizes[l] * F; }
+  std::vector<scalar_t> scratch(static_cast<size_t>(total), scalar_t(0));
+#pragma omp parallel for schedule(static, 1) num_threads(threads)
+  for (int64_t task = 0; task < L * parts; ++task) {
+    const int64_t l = task % L, p = task / L;
+    const int64_t p0 = n_pts * p / parts, p1 = n_pts * (p + 1) / parts;
+    scalar_t* dst = p == 0 ? gt + lv.offsets[l] * F : scratch.data() + scratch_off[l * parts + p];
+    scatter_level<scalar_t, FC>(gout, x, dst, lv.offsets[l], p0, p1, F, lv, l);
+  }
+  for (int64_t l = 0; l < L; ++l) {
+    scalar_t* dst = gt + lv.offsets[l] * F;
+    const int64_t m = sizes[l] * F;
+    for (int64_t p = 1; p < parts; ++p) {
+      const scalar_t* src = scratch.data() + scratch_off[l * parts + p];
+#pragma omp parallel for schedule(static) num_threads(threads)
+      for (int64_t e = 0; e < m; ++e) dst[e] += src[e];
+    }
+  }
+}
+
+Levels make_levels(const std::vector<int64_t>& offsets, const std::vector<int64_t>& res,
+                   const std::vector<bool>& dense, int64_t table_size) {
+  TORCH_CHECK(offsets.size() == res.size() && res.size() == dense.size(), "level arrays differ in length");
+  TORCH_CHECK(table_size > 0 && (table_size & (table_size - 1)) == 0 && table_size <= (int64_t(1) << 32),
+              "hash table size must be a power of two <= 2^32");
+  Levels lv{offsets, res, std::vector<uint8_t>(dense.begin(), dense.end()),
+            static_cast<uint32_t>(table_size - 1)};
+  return lv;
+}
+
+void check_inputs(const torch::Tensor& x, const torch::Tensor& table) {
+  TORCH_CHECK(x.device().is_cpu() && table.device().is_cpu(), "hashgrid_cpp: CPU tensors only");
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "positions must be (n, 3)");
+  TORCH_CHECK(table.dim() == 2, "table must be (rows, features)");
+  TORCH_CHECK(x.scalar_type() == table.scalar_type(), "positions and table must share a dtype");
+  TORCH_CHECK(x.is_contiguous() && table.is_contiguous(), "inputs must be contiguous");
+}
+
+#define HG_DISPATCH_F(F, FN, ...)                           \
+  switch (F) {                                              \
+    case 1: FN<scalar_t, 1>(__VA_ARGS__); break;            \
+    case 2: FN<scalar_t, 2>(__VA_ARGS__); break;            \
+    case 4: FN<scalar_t, 4>(__VA_ARGS__); break;            \
+    case 8: FN<scalar_t, 8>(__VA_ARGS__); break;            \
+    default: FN<scalar_t, 0>(__VA_ARGS__); break;           \
+  }
+
+torch::Tensor forward(torch::Tensor x, torch::Tensor table, std::vector<int64_t> offsets,
+                      std::vector<int64_t> res, std::vector<bool> dense, int64_t table_size) {
+  check_inputs(x, table);
+  const Levels lv = make_levels(offsets, res, dense, table_size);
+  const int64_t n = x.size(0), F = table.size(1);
+  auto out = torch::empty({n, lv.num() * F}, table.options());
+  if (n == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hashgrid_forward", [&] {
+    HG_DISPATCH_F(F, forward_impl, x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(),
+                  out.data_ptr<scalar_t>(), n, F, lv);
+  });
+  return out;
+}
+
+std::vector<torch::Tensor> backward(torch::Tensor grad_out, torch::Tensor x, torch::Tensor table,
+                                    std::vector<int64_t> offsets, std::vector<int64_t> res,
+                                    std::vector<bool> dense, int64_t table_size,
+                                    std::vector<int64_t> sizes, bool need_x, bool need_table) {
+  check_inputs(x, table);
+  const Levels lv = make_levels(offsets, res, dense, table_size);
+  const int64_t n = x.size(0), F = table.size(1);
+  TORCH_CHECK(grad_out.is_contiguous() && grad_out.scalar_type() == x.scalar_type() &&
+              grad_out.dim() == 2 && grad_out.size(0) == n && grad_out.size(1) == lv.num() * F,
+              "grad_out must be contiguous (n, L*F) in the positions' dtype");
+  TORCH_CHECK(static_cast<int64_t>(sizes.size()) == lv.num(), "one size per level");
+  torch::Tensor gx, gt;
+  if (need_x) gx = torch::zeros_like(x);
+  if (need_table) gt = torch::zeros_like(table);
+  if (n == 0) return {gx, gt};
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hashgrid_backward", [&] {
+    const scalar_t* g = grad_out.data_ptr<scalar_t>();
+    if (need_table)
+      HG_DISPATCH_F(F, grad_table_impl, g, x.data_ptr<scalar_t>(), gt.data_ptr<scalar_t>(), n, F, lv, sizes);
+    if (need_x)
+      HG_DISPATCH_F(F, grad_x_impl, g, x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(),
+                    gx.data_ptr<scalar_t>(), n, F, lv);
+  });
+  return {gx, gt};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &forward, "hash grid forward (N,3) -> (N, L*F)");
+  m.def("backward", &backward, "hash grid backward -> [grad_x or None, grad_table or None]");
+}

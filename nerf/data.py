@@ -1,0 +1,164 @@
+"""Training rays from a SceneData: the images in memory, rays generated per batch in the model frame.
+
+Frames: a SceneData is in CAPTURE coordinates; the field works in the MODEL frame of the 4x4
+similarity ``to_model`` (x_model = s R x_capture + t; ``scene.metadata["normalization"]`` when the
+project stored one, else ``scene.normalization()``), so the cameras lie within about [-1, 1]^3.
+Ray directions are unit vectors, so a distance along a ray in model units is ``s`` times the
+same distance in capture units (``RayDataset.scale``); ``to_capture`` is the inverse similarity
+for exports.
+
+Pixels: rays go through pixel centres (i + 0.5, j + 0.5), OpenCV camera axes (+z forward), as
+``cloudstudio.io.cameras.pixel_rays``. Images with lens distortion are undistorted once at load
+(``undistort_image``), after which their pinhole intrinsics are exact and a ray is one matrix
+product, which is what makes drawing 4096 random rays per step cheap.
+
+Storage: every image's pixels as one (n_pixels, 3) uint8 tensor (a quarter of float32's memory),
+with per-image offsets; ``sample`` draws pixels uniformly over all training pixels (nerfstudio's
+pixel sampler) from a torch.Generator, so a batch is reproducible from the generator's state.
+Camera index k of a ray is the image's position in ``indices`` (what the appearance embedding and
+the pose refinement of the model are indexed by).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cloudstudio.io.cameras import Intrinsics, undistort_image
+from cloudstudio.io.errors import InputError
+
+
+@dataclass
+class RayBatch:
+    """origins, directions (n, 3) float32 model frame, unit directions; camera_indices (n,) int64;
+    rgb (n, 3) float32 in [0, 1]."""
+
+    origins: torch.Tensor
+    directions: torch.Tensor
+    camera_indices: torch.Tensor
+    rgb: torch.Tensor
+
+    def to(self, device) -> "RayBatch":
+        return RayBatch(self.origins.to(device), self.directions.to(device), self.camera_indices.to(device),
+                        self.rgb.to(device))
+
+
+def load_project_scene(project: Path | str, holdout_every: int = 8):
+    """The SceneData of a project (sfm/scene.json) or of a dataset folder holding transforms.json."""
+    from cloudstudio.io.dataset import load_transforms_json
+    from cloudstudio.io.scenefile import load_scene
+    root = Path(project)
+    if (root / "sfm" / "scene.json").is_file():
+        return load_scene(root, holdout_every)
+    if (root / "transforms.json").is_file():
+        return load_transforms_json(root / "transforms.json")
+    raise InputError(f"'{root}' has no cameras (neither sfm/scene.json nor transforms.json).",
+                     "Run `cloudstudio ingest` or `cloudstudio import` to make a project first.")
+
+
+def model_similarity(scene) -> np.ndarray:
+    """(4, 4) capture -> model similarity: the project's stored one, else scene.normalization()."""
+    stored = scene.metadata.get("normalization")
+    return np.asarray(stored, np.float64).reshape(4, 4) if stored is not None else scene.normalization()
+
+
+def camera_rays(intr: Intrinsics, c2w_model: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pinhole rays of every pixel centre, row-major: (origins (H*W, 3), unit dirs (H*W, 3)) float32.
+
+    ``intr`` must be distortion-free (the renderer draws ideal pinhole images)."""
+    jj, ii = torch.meshgrid(torch.arange(intr.height, dtype=torch.float64),
+                            torch.arange(intr.width, dtype=torch.float64), indexing="ij")
+    return _pinhole_rays(ii.reshape(-1) + 0.5, jj.reshape(-1) + 0.5, torch.as_tensor(intr.K)[None],
+                         torch.as_tensor(np.asarray(c2w_model, np.float64))[None])
+
+
+def _pinhole_rays(u: torch.Tensor, v: torch.Tensor, K: torch.Tensor, c2w: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rays at pixel positions (u, v) (n,) with per-ray or shared K (n|1, 3, 3), c2w (n|1, 4, 4)."""
+    x = (u - K[:, 0, 2]) / K[:, 0, 0]
+    y = (v - K[:, 1, 2]) / K[:, 1, 1]
+    d_cam = torch.stack([x, y, torch.ones_like(x)], dim=-1)
+    d = torch.einsum("nij,nj->ni", c2w[:, :3, :3], d_cam)
+    d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+    o = c2w[:, :3, 3].expand_as(d)
+    return o.float().contiguous(), d.float().contiguous()
+
+
+def _read_rgb(path: Path, size: tuple[int, int] | None) -> np.ndarray:
+    from PIL import Image
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+            if size is not None and im.size != size:
+                im = im.resize(size, Image.BILINEAR)
+            return np.asarray(im, dtype=np.uint8)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"Cannot read the image '{path}' ({exc}).", "Re-create or remove the image.") from exc
+
+
+class RayDataset:
+    """Posed images of one split, in the model frame (see module docstring).
+
+    ``indices``: SceneData image indices in this set. ``image_scale``: images are resized by this
+    factor at load (intrinsics scaled to match). Thread affinity: read-only after construction.
+    """
+
+    def __init__(self, scene, indices: list[int], to_model: np.ndarray, image_scale: float = 1.0) -> None:
+        if not indices:
+            raise InputError("The scene has no images in this split.", "Add images or change the train/test split.")
+        self.indices = list(indices)
+        self.to_model = np.asarray(to_model, np.float64)
+        self.to_capture = np.linalg.inv(self.to_model)
+        model_scene = scene.transformed(self.to_model)
+        self.scale = float(np.cbrt(np.linalg.det(self.to_model[:3, :3])))
+        self.c2w = model_scene.c2w[self.indices]  # (n, 4, 4) float64, model frame
+        self.intrinsics: list[Intrinsics] = []
+        pixels, offsets = [], [0]
+        for i in self.indices:
+            intr = scene.intrinsics[i]
+            if image_scale != 1.0:
+                intr = intr.scaled(image_scale)
+            img = _read_rgb(scene.image_paths[i], (intr.width, intr.height))
+            if intr.has_distortion:
+                img, intr = undistort_image(img, intr)
+            self.intrinsics.append(intr)
+            pixels.append(torch.from_numpy(img.reshape(-1, 3).copy()))
+            offsets.append(offsets[-1] + img.shape[0] * img.shape[1])
+        self.pixels = torch.cat(pixels)  # (n_pixels, 3) uint8
+        self.offsets = torch.tensor(offsets, dtype=torch.int64)  # (n + 1,)
+        self.widths = torch.tensor([k.width for k in self.intrinsics], dtype=torch.int64)
+        self._K = torch.as_tensor(np.stack([k.K for k in self.intrinsics]))  # (n, 3, 3) float64
+        self._c2w = torch.as_tensor(self.c2w)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @property
+    def num_pixels(self) -> int:
+        return int(self.offsets[-1])
+
+    def rays_of_pixels(self, flat: torch.Tensor) -> RayBatch:
+        """Rays of global pixel indices ``flat`` (n,) int64 into ``pixels``."""
+        cam = torch.searchsorted(self.offsets, flat, right=True) - 1
+        local = flat - self.offsets[cam]
+        w = self.widths[cam]
+        v, u = local // w, local % w
+        o, d = _pinhole_rays(u.double() + 0.5, v.double() + 0.5, self._K[cam], self._c2w[cam])
+        return RayBatch(o, d, cam, self.pixels[flat].float() / 255.0)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> RayBatch:
+        """``n`` rays drawn uniformly over all pixels (with replacement)."""
+        return self.rays_of_pixels(torch.randint(0, self.num_pixels, (n,), generator=generator))
+
+    def image(self, k: int) -> np.ndarray:
+        """Image k of this set (H, W, 3) float32 in [0, 1] (after scaling and undistortion)."""
+        intr = self.intrinsics[k]
+        px = self.pixels[int(self.offsets[k]):int(self.offsets[k + 1])]
+        return (px.float() / 255.0).reshape(intr.height, intr.width, 3).numpy()
+
+    def image_rays(self, k: int) -> RayBatch:
+        """Every pixel of image k, row-major."""
+        return self.rays_of_pixels(torch.arange(int(self.offsets[k]), int(self.offsets[k + 1])))
