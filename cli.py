@@ -173,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
     b.add_argument("--work", default=None, help="keep working files here (default: a temp folder)")
     p.set_defaults(func=_cmd_bench)
+
+    from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers as add_session
+    add_session(sub)
+    add_bench_parser(bsub)
     return parser
 
 

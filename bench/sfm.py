@@ -6,7 +6,12 @@ recovered cameras with a reference after a similarity alignment of camera centre
 - fountain-P11, Herz-Jesus-P8: Strecha ground-truth cameras, photos in;
 - beer: its reference COLMAP model (71 frames = every 10th video frame, found by thumbnail
   matching); our keyframes fall between them, so reference poses are interpolated (centres
-  linearly, rotations by slerp) at our frame indices: the figure includes that interpolation;
+  linearly, rotations by slerp) at our frame indices: the figure includes that interpolation.
+  The reference itself is broken in three places (consecutive frames 1/3 s apart jump 8-12
+  units where every other step is <= 1.2, with 167-174 deg turns: SfM folded the symmetric can
+  and floor tiles), so it is compared per continuous segment (split where a step exceeds 5x
+  the median step, each segment aligned on its own); `rot_err_deg_whole` / `center_err_rel_whole`
+  give the single-alignment figures too;
 - room_video: no reference; reports what registers, or the message a user would see.
 Rotation error: angle of R_gt^T (R_align R_est), median over frames, in degrees. Centre error:
 |aligned centre - gt centre| / extent, extent = diagonal of the reference centres' bounding box.
@@ -99,7 +104,15 @@ def _beer_frame_indices(video: Path, images: list[Path]) -> dict[str, int]:
     return out
 
 
-def _reference_beer(root: Path, scene, frames) -> tuple[np.ndarray, np.ndarray]:
+def reference_segments(centres: np.ndarray, factor: float = 5.0) -> list[np.ndarray]:
+    """Index arrays of the continuous runs of a trajectory: split where a step between
+    consecutive centres exceeds `factor` x the median step. Known answer: steps 1,1,20,1 -> [0..2],[3..4]."""
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    cuts = np.nonzero(steps > factor * np.median(steps))[0]
+    return [seg for seg in np.split(np.arange(len(centres)), cuts + 1) if len(seg)]
+
+
+def _reference_beer(root: Path, scene, frames) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     from scipy.spatial.transform import Rotation, Slerp
     from cloudstudio.io.dataset import load_colmap_model
     ref = load_colmap_model(root / "sparse" / "0", root / "images")
@@ -107,17 +120,39 @@ def _reference_beer(root: Path, scene, frames) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort([index[p.name] for p in ref.image_paths])
     t_ref = np.array([index[ref.image_paths[i].name] for i in order], float)
     c_ref = ref.c2w[order]
-    slerp = Slerp(t_ref, Rotation.from_matrix(c_ref[:, :3, :3]))
-    est, out = [], []
-    for k, p in enumerate(scene.image_paths):
-        t = float(frames[p.name])
-        if t_ref[0] <= t <= t_ref[-1]:
-            m = np.eye(4)
-            m[:3, :3] = slerp([t]).as_matrix()[0]
-            m[:3, 3] = [np.interp(t, t_ref, c_ref[:, a, 3]) for a in range(3)]
-            est.append(scene.c2w[k])
-            out.append(m)
-    return np.array(est), np.array(out)
+    est, out, seg_of = [], [], []
+    for seg_id, seg in enumerate(reference_segments(c_ref[:, :3, 3])):
+        if len(seg) < 2:
+            continue
+        ts, cs = t_ref[seg], c_ref[seg]
+        slerp = Slerp(ts, Rotation.from_matrix(cs[:, :3, :3]))
+        for k, p in enumerate(scene.image_paths):
+            t = float(frames[p.name])
+            if ts[0] <= t <= ts[-1]:
+                m = np.eye(4)
+                m[:3, :3] = slerp([t]).as_matrix()[0]
+                m[:3, 3] = [np.interp(t, ts, cs[:, a, 3]) for a in range(3)]
+                est.append(scene.c2w[k])
+                out.append(m)
+                seg_of.append(seg_id)
+    seg_of = np.array(seg_of)
+    return np.array(est), np.array(out), [np.nonzero(seg_of == s)[0] for s in np.unique(seg_of)]
+
+
+def segment_errors(est: np.ndarray, ref: np.ndarray, segments: list[np.ndarray]) -> tuple[float, float]:
+    """Median rotation / relative centre error over all frames, each segment aligned separately;
+    centre errors are relative to the extent of the whole reference."""
+    from cloudstudio.io.cameras import rotation_error_deg, similarity_align
+    extent = float(np.linalg.norm(ref[:, :3, 3].max(0) - ref[:, :3, 3].min(0)))
+    rot, cen = [], []
+    for seg in segments:
+        if len(seg) < 3:
+            continue
+        s, R, t = similarity_align(est[seg, :3, 3], ref[seg, :3, 3])
+        centres = (s * (R @ est[seg, :3, 3].T)).T + t
+        rot += [float(rotation_error_deg(R @ e[:3, :3], r[:3, :3])) for e, r in zip(est[seg], ref[seg])]
+        cen += list(np.linalg.norm(centres - ref[seg, :3, 3], axis=1) / extent)
+    return float(np.median(rot)), float(np.median(cen))
 
 
 def run_scene(name: str, data: Path, work: Path) -> dict:
@@ -153,9 +188,14 @@ def run_scene(name: str, data: Path, work: Path) -> dict:
                   frames_decoded=summary.frames_decoded,
                   reprojection_error_px=round(summary.reprojection_error_px, 4))
     if ref is not None:
-        est, gt = ref(scene, frames)
+        est, gt, *segments = ref(scene, frames)
         record["rot_err_deg_median"], record["center_err_rel_median"] = pose_errors(est, gt)
         record["compared_frames"] = int(len(est))
+        if segments:
+            record["rot_err_deg_whole"] = record["rot_err_deg_median"]
+            record["center_err_rel_whole"] = record["center_err_rel_median"]
+            record["rot_err_deg_median"], record["center_err_rel_median"] = segment_errors(est, gt, segments[0])
+            record["reference_segments"] = len(segments[0])
     return record
 
 

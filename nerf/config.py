@@ -160,6 +160,12 @@ class NerfactoConfig:
         return _from_dict(cls, data, source)
 
 
+def config_from_dict(cls, data, where: str = "config"):
+    """Build config dataclass ``cls`` from a parsed JSON dict with the checks of ``from_json``
+    (for configs that embed a NerfactoConfig, such as the trainer's)."""
+    return _from_dict(cls, data, where)
+
+
 def _from_dict(cls, data, where: str):
     """Build dataclass ``cls`` from a JSON dict, checking keys (nested dataclasses, tuples)."""
     if not isinstance(data, dict):

@@ -14,9 +14,11 @@ tcnn's). Features are trilinearly interpolated from the 8 corners; the output is
 All levels share one parameter ``table`` (sum of level sizes, F), init U(-1e-4, 1e-4) as tcnn.
 
 ``hash_grid_reference`` is the slow obviously-correct version (a Python loop over levels and
-the 8 corners) that tests compare with on outputs and gradients. Pure torch: tcnn is not
-available on these CPUs; a compiled CPU kernel may replace ``HashGridEncoding.forward`` later
-(the issue measured the gather backward at ~57 % of the time) and must match the reference.
+the 8 corners) that tests compare with on outputs and gradients. tcnn is not available on
+these CPUs; ``backend`` picks the implementation: "torch" (this file, the reference), "cpp"
+(nerf/hashgrid_cpp.py, a compiled OpenMP kernel with the same numbers; raises if it cannot be
+built) or "auto" (cpp for CPU float32/float64 inputs when it builds, else torch, with one
+logged warning if the build fails).
 
 Spherical harmonics
 -------------------
@@ -27,12 +29,16 @@ Spherical harmonics
 
 from __future__ import annotations
 
+import logging
 import math
 
 import torch
 from torch import nn
 
 PRIMES = (1, 2654435761, 805459861)
+BACKENDS = ("auto", "torch", "cpp")
+_log = logging.getLogger(__name__)
+_warned: list[str] = []  # fallback warning logged once per process
 
 
 def level_resolutions(num_levels: int, base_res: int, max_res: int) -> list[int]:
@@ -50,8 +56,12 @@ class HashGridEncoding(nn.Module):
     """Multi-resolution hash grid; forward (n, 3) in [0,1] -> (n, num_levels * features)."""
 
     def __init__(self, num_levels: int = 16, features_per_level: int = 2, log2_hashmap_size: int = 19,
-                 base_res: int = 16, max_res: int = 2048, init_scale: float = 1e-4) -> None:
+                 base_res: int = 16, max_res: int = 2048, init_scale: float = 1e-4,
+                 backend: str = "auto") -> None:
         super().__init__()
+        if backend not in BACKENDS:
+            raise ValueError(f"hash grid backend must be one of {BACKENDS}, got {backend!r}")
+        self.backend = backend
         self.num_levels = num_levels
         self.features_per_level = features_per_level
         self.table_size = 2**log2_hashmap_size
@@ -94,6 +104,20 @@ class HashGridEncoding(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 2 or x.shape[-1] != 3:
             raise ValueError(f"hash grid expects (n, 3) positions, got {tuple(x.shape)}")
+        if self.backend != "torch":
+            from cloudstudio.nerf import hashgrid_cpp
+            if self.backend == "cpp":
+                return hashgrid_cpp.hash_grid_cpp(self, x)
+            if hashgrid_cpp.supports(x, self.table):
+                if hashgrid_cpp.load_extension() is not None:
+                    return hashgrid_cpp.hash_grid_cpp(self, x)
+                if not _warned:
+                    _warned.append(str(hashgrid_cpp.load_error()))
+                    _log.warning("C++ hash grid unavailable (%s); using the slower torch path", _warned[0])
+        return self.forward_torch(x)
+
+    def forward_torch(self, x: torch.Tensor) -> torch.Tensor:
+        """The pure-torch encoding (the reference the C++ kernel is tested against)."""
         res_f = self._res.to(x.dtype)
         scaled = torch.clamp(x, 0.0, 1.0)[:, None, :] * res_f[None, :, None]  # (n, L, 3)
         # clamp so x = 1 uses the last cell with frac 1 (corner N exists, N + 1 does not)

@@ -86,6 +86,18 @@ class NerfactoModel(nn.Module):
         self.sampler.training = mode
         return self
 
+    def get_extra_state(self) -> dict:
+        """The sampler's schedule counters (not parameters), kept in the state dict so a resumed
+        run places its samples exactly as an uninterrupted one (plain ints/floats: weights_only)."""
+        s = self.sampler
+        return {"sampler_step": int(s._step), "steps_since_update": int(s._steps_since_update),
+                "anneal": float(s.anneal)}
+
+    def set_extra_state(self, state: dict) -> None:
+        s = self.sampler
+        s._step, s._steps_since_update = int(state["sampler_step"]), int(state["steps_since_update"])
+        s.anneal = float(state["anneal"])
+
     def density_fns(self) -> list:
         nets = self.proposal_networks
         return [nets[min(i, len(nets) - 1)] for i in range(self.cfg.sampler.num_proposal_iterations)]

@@ -60,12 +60,17 @@ def cmd_host(args: argparse.Namespace) -> int:
     scene = BytesScene(pack_scene(Path(args.project)), Path(args.project).name[:128] or "scene")
 
     async def run() -> None:
+        import signal
         host = HostSession(scene, mailbox_url=args.mailbox, transport=_transport(args),
                            on_effect=_print_effect, reinvite=True)
         host.start()
         await host.invite()
+        done = asyncio.Event()
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, done.set)
         try:
-            await asyncio.Event().wait()  # until Ctrl-C
+            if args.orbit:
+                await _orbit(host, done)
+            await done.wait()  # until Ctrl-C or SIGTERM
         finally:
             await host.stop()
 
@@ -74,6 +79,26 @@ def cmd_host(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("Session ended.", file=sys.stderr)
     return 0
+
+
+async def _orbit(host, done: asyncio.Event) -> None:
+    """Headless host camera: circle the origin at radius 2 m, one turn per 10 s, at 60 Hz,
+    looking at the origin (OpenCV axes: +z forward, +y down = world -z; world up is +z)."""
+    import math
+    import numpy as np
+    from cloudstudio.io.cameras import rotmat_to_qvec
+    from .codec import Pose
+    r0 = np.array([[0.0, 0, -1], [1, 0, 0], [0, -1, 0]])  # columns x_c=+y_w, y_c=-z_w, z_c=-x_w
+    t0 = asyncio.get_running_loop().time()
+    while not done.is_set():
+        a = 2 * math.pi * (asyncio.get_running_loop().time() - t0) / 10.0
+        rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+        q = rotmat_to_qvec(rz @ r0)
+        if host.machine.leader == host.machine.name:
+            host.local_pose(Pose(0, 0, 0, (2 * math.cos(a), 2 * math.sin(a), 0.0),
+                                 tuple(float(v) for v in q), 500.0, 500.0, 320.0, 240.0,
+                                 640, 480))
+        await asyncio.sleep(1 / 60)
 
 
 def cmd_join(args: argparse.Namespace) -> int:
@@ -145,6 +170,8 @@ def add_parsers(sub) -> None:
                        "7-guitar-sunset) for each viewer to type; a fresh code appears when one "
                        "is used. Runs until Ctrl-C.")
     p.add_argument("project", help="project folder")
+    p.add_argument("--orbit", action="store_true",
+                   help="headless: move the host camera around the scene (for joiners to follow)")
     _net_options(p)
     p.set_defaults(func=cmd_host)
 

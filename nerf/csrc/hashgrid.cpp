@@ -17,6 +17,7 @@
 #include <torch/extension.h>
 #include <omp.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <vector>
@@ -70,23 +71,55 @@ inline void locate(const scalar_t* p, const Levels& lv, int64_t l, Cell<scalar_t
     c.w[k] = (c.wa[2][k >> 2 & 1] * c.wa[1][k >> 1 & 1]) * c.wa[0][k & 1];
 }
 
+// Visit points [p0, p1) of level l in order, locating each cell PF points ahead and
+// prefetching its 8 rows of mem (read or write), so random table accesses overlap.
+constexpr int PF = 8;
+constexpr int64_t CHUNK = 512;  // points per task: one level's cells stay in a small ring
+
+template <typename scalar_t, bool WRITE, typename Body>
+inline void for_cells(const scalar_t* x, const Levels& lv, int64_t l, int64_t p0, int64_t p1,
+                      const scalar_t* mem, int64_t F, Body body) {
+  Cell<scalar_t> ring[PF];
+  auto fetch = [&](int64_t i) {
+    Cell<scalar_t>& c = ring[i % PF];
+    locate(x + 3 * i, lv, l, c);
+    for (int k = 0; k < 8; ++k) __builtin_prefetch(mem + c.row[k] * F, WRITE ? 1 : 0, 3);
+  };
+  for (int64_t i = p0; i < std::min(p1, p0 + PF); ++i) fetch(i);
+  for (int64_t i = p0; i < p1; ++i) {
+    body(i, ring[i % PF]);
+    if (i + PF < p1) fetch(i + PF);
+  }
+}
+
 // FC > 0: feature count known at compile time (unrolled); FC == 0: runtime F.
 template <typename scalar_t, int FC>
 void forward_impl(const scalar_t* x, const scalar_t* table, scalar_t* out, int64_t n_pts,
                   int64_t F_rt, const Levels& lv) {
   const int64_t F = FC > 0 ? FC : F_rt;
   const int64_t L = lv.num();
+  const int64_t chunks = (n_pts + CHUNK - 1) / CHUNK;
 #pragma omp parallel for schedule(static) num_threads(at::get_num_threads())
-  for (int64_t i = 0; i < n_pts; ++i) {
-    Cell<scalar_t> c;
+  for (int64_t ch = 0; ch < chunks; ++ch) {
+    const int64_t p0 = ch * CHUNK, p1 = std::min(n_pts, p0 + CHUNK);
     for (int64_t l = 0; l < L; ++l) {
-      locate(x + 3 * i, lv, l, c);
-      scalar_t* o = out + (i * L + l) * F;
-      for (int64_t f = 0; f < F; ++f) o[f] = scalar_t(0);
-      for (int k = 0; k < 8; ++k) {
-        const scalar_t* t = table + c.row[k] * F;
-        for (int64_t f = 0; f < F; ++f) o[f] += c.w[k] * t[f];
-      }
+      for_cells<scalar_t, false>(x, lv, l, p0, p1, table, F, [&](int64_t i, const Cell<scalar_t>& c) {
+        scalar_t acc[FC > 0 ? FC : 1] = {};
+        scalar_t* o = out + (i * L + l) * F;
+        if (FC > 0) {
+          for (int k = 0; k < 8; ++k) {
+            const scalar_t* t = table + c.row[k] * F;
+            for (int f = 0; f < FC; ++f) acc[f] += c.w[k] * t[f];
+          }
+          for (int f = 0; f < FC; ++f) o[f] = acc[f];
+        } else {
+          for (int64_t f = 0; f < F; ++f) o[f] = scalar_t(0);
+          for (int k = 0; k < 8; ++k) {
+            const scalar_t* t = table + c.row[k] * F;
+            for (int64_t f = 0; f < F; ++f) o[f] += c.w[k] * t[f];
+          }
+        }
+      });
     }
   }
 }
@@ -102,15 +135,18 @@ inline void point_grad(const Cell<scalar_t>& c, const scalar_t* table, const sca
     for (int64_t f = 0; f < (FC > 0 ? FC : F); ++f) s += t[f] * g[f];
     dot[k] = s;
   }
-  for (int a = 0; a < 3; ++a) {
-    const int b1 = (a + 1) % 3, b2 = (a + 2) % 3;
-    scalar_t s = 0;
-    for (int k = 0; k < 8; ++k) {
-      const scalar_t sign = (k >> a & 1) ? scalar_t(1) : scalar_t(-1);
-      s += sign * c.wa[b1][k >> b1 & 1] * c.wa[b2][k >> b2 & 1] * dot[k];
+  // d/df_x = sum over the (y, z) corners of wy wz (dot[x=1] - dot[x=0]); likewise y and z.
+  const scalar_t (*w)[2] = c.wa;
+  scalar_t sx = 0, sy = 0, sz = 0;
+  for (int j = 0; j < 2; ++j)
+    for (int i = 0; i < 2; ++i) {
+      sx += w[1][i] * w[2][j] * (dot[1 + 2 * i + 4 * j] - dot[2 * i + 4 * j]);
+      sy += w[0][i] * w[2][j] * (dot[i + 2 + 4 * j] - dot[i + 4 * j]);
+      sz += w[0][i] * w[1][j] * (dot[i + 2 * j + 4] - dot[i + 2 * j]);
     }
-    gx[a] += s * res;  // d frac / d x = N_l inside the clamp
-  }
+  gx[0] += sx * res;  // d frac / d x = N_l inside the clamp
+  gx[1] += sy * res;
+  gx[2] += sz * res;
 }
 
 template <typename scalar_t>
@@ -121,16 +157,19 @@ void grad_x_impl(const scalar_t* gout, const scalar_t* x, const scalar_t* table,
                  int64_t n_pts, int64_t F_rt, const Levels& lv) {
   const int64_t F = FC > 0 ? FC : F_rt;
   const int64_t L = lv.num();
+  const int64_t chunks = (n_pts + CHUNK - 1) / CHUNK;
 #pragma omp parallel for schedule(static) num_threads(at::get_num_threads())
-  for (int64_t i = 0; i < n_pts; ++i) {
-    Cell<scalar_t> c;
-    scalar_t acc[3] = {0, 0, 0};
+  for (int64_t ch = 0; ch < chunks; ++ch) {
+    const int64_t p0 = ch * CHUNK, p1 = std::min(n_pts, p0 + CHUNK);
+    scalar_t acc[CHUNK][3] = {};  // levels summed in order 0..L-1 per point
     for (int64_t l = 0; l < L; ++l) {
-      locate(x + 3 * i, lv, l, c);
-      point_grad<scalar_t, FC>(c, table, gout + (i * L + l) * F, F,
-                               static_cast<scalar_t>(lv.res[l]), acc);
+      const scalar_t res = static_cast<scalar_t>(lv.res[l]);
+      for_cells<scalar_t, false>(x, lv, l, p0, p1, table, F, [&](int64_t i, const Cell<scalar_t>& c) {
+        point_grad<scalar_t, FC>(c, table, gout + (i * L + l) * F, F, res, acc[i - p0]);
+      });
     }
-    for (int a = 0; a < 3; ++a) gx[3 * i + a] = inside(x[3 * i + a]) ? acc[a] : scalar_t(0);
+    for (int64_t i = p0; i < p1; ++i)
+      for (int a = 0; a < 3; ++a) gx[3 * i + a] = inside(x[3 * i + a]) ? acc[i - p0][a] : scalar_t(0);
   }
 }
 
@@ -139,15 +178,13 @@ template <typename scalar_t, int FC>
 void scatter_level(const scalar_t* gout, const scalar_t* x, scalar_t* dst, int64_t base,
                    int64_t p0, int64_t p1, int64_t F, const Levels& lv, int64_t l) {
   const int64_t L = lv.num();
-  Cell<scalar_t> c;
-  for (int64_t i = p0; i < p1; ++i) {
-    locate(x + 3 * i, lv, l, c);
+  for_cells<scalar_t, true>(x, lv, l, p0, p1, dst - base * F, F, [&](int64_t i, const Cell<scalar_t>& c) {
     const scalar_t* g = gout + (i * L + l) * F;
     for (int k = 0; k < 8; ++k) {
       scalar_t* t = dst + (c.row[k] - base) * F;
       for (int64_t f = 0; f < (FC > 0 ? FC : F); ++f) t[f] += c.w[k] * g[f];
     }
-  }
+  });
 }
 
 template <typename scalar_t, int FC>

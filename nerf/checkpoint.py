@@ -1,0 +1,80 @@
+"""Trainer checkpoints in PROJECT/model/: tensors as a state dict, configuration as JSON.
+
+Files (every write atomic: temp file + fsync + rename, ``cloudstudio.io.atomic``):
+  config.json      the TrainConfig (which embeds the NerfactoConfig) as JSON, for people and tools;
+  checkpoint.pt    ``torch.save`` of a dict holding only tensors, numbers, strings, lists and dicts
+                   (loadable with ``torch.load(weights_only=True)``: no class is ever pickled);
+  checkpoint.json  a summary of the latest checkpoint (step, seconds, PSNR, frame) for the CLI/editor.
+checkpoint.pt is self-contained (it carries the config JSON and the capture -> model similarity),
+so a reader never pairs a checkpoint with a config from another run.
+
+Keys of checkpoint.pt: format (int), config_json (str), step (int), train_seconds (float),
+num_images (int), to_model (4x4 list, capture -> model similarity), model (state dict),
+optimizers / schedulers ({group name: state dict}), rng ({name: uint8 generator state}),
+trainer (dict of the trainer's plateau/non-finite counters and its eval history).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+from cloudstudio.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from cloudstudio.io.errors import ProjectError
+
+FORMAT = 1
+CONFIG_NAME = "config.json"
+CHECKPOINT_NAME = "checkpoint.pt"
+SUMMARY_NAME = "checkpoint.json"
+
+
+def save_checkpoint(model_dir: Path | str, state: dict[str, Any], summary: dict[str, Any] | None = None) -> Path:
+    """Write ``state`` (see module docstring) to model_dir/checkpoint.pt atomically; returns its path."""
+    import torch
+
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(dict(state, format=FORMAT), buf)
+    path = model_dir / CHECKPOINT_NAME
+    atomic_write_bytes(path, buf.getvalue())
+    if summary is not None:
+        atomic_write_json(model_dir / SUMMARY_NAME, summary)
+    return path
+
+
+def write_config(model_dir: Path | str, config_json: str) -> None:
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(model_dir / CONFIG_NAME, config_json)
+
+
+def has_checkpoint(model_dir: Path | str) -> bool:
+    return (Path(model_dir) / CHECKPOINT_NAME).is_file()
+
+
+def load_checkpoint(model_dir: Path | str, map_location: str = "cpu") -> dict[str, Any]:
+    """The state dict of model_dir/checkpoint.pt, loaded with weights_only=True."""
+    import torch
+
+    path = Path(model_dir) / CHECKPOINT_NAME
+    if not path.is_file():
+        raise ProjectError(f"There is no trained model in '{model_dir}' ({path.name} is missing).",
+                           "Run `cloudstudio train` on the project first.")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises several unrelated types for a damaged file
+        raise ProjectError(f"The model checkpoint '{path}' is damaged ({exc}).",
+                           "Delete the project's model folder and train again.") from exc
+    if not isinstance(state, dict) or state.get("format", 0) > FORMAT:
+        raise ProjectError(f"'{path}' was written by a newer cloudstudio.", "Update cloudstudio.")
+    return state
+
+
+def read_summary(model_dir: Path | str) -> dict[str, Any] | None:
+    path = Path(model_dir) / SUMMARY_NAME
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text(encoding="utf-8"))

@@ -1,0 +1,211 @@
+"""`cloudstudio train` and `cloudstudio render`: argparse subcommands for the radiance field.
+
+``add_parsers(subparsers)`` adds both to the CLI's subparsers; each sets ``func`` to a function
+taking the parsed Namespace and returning the exit status (0 done, 130 stopped by Ctrl-C after
+saving a checkpoint). Heavy imports (torch) happen inside the commands, so `--help` stays instant.
+
+train: resumes from PROJECT/model/checkpoint.pt when there is one (with the config it was started
+with; --minutes, --max-steps and --device may change), unless --fresh. Ctrl-C asks the trainer to
+stop after the current step and save; a second Ctrl-C aborts at once (the last periodic checkpoint
+stays valid: every write is atomic).
+render: depth is written as a 16-bit PNG holding the distance along the ray in capture units x 1000
+(millimetres for metric captures), or as raw float32 when the output ends in .npy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+from pathlib import Path
+
+
+def add_parsers(sub) -> None:
+    """Add `train` and `render` to an argparse subparsers object."""
+    p = sub.add_parser("train", help="train the radiance field (nerfacto) of a project",
+                       description="Train nerfacto on the project's cameras, with checkpoints in "
+                       "PROJECT/model/; resumes from the last checkpoint after a crash, a kill or Ctrl-C.")
+    p.add_argument("project", help="project folder (from `cloudstudio ingest` or `import`)")
+    p.add_argument("--preset", choices=("nerfacto", "cpu-fast", "big"), default=None,
+                   help="model preset (default nerfacto; a resumed run keeps its own)")
+    p.add_argument("--minutes", type=float, default=None, help="training-time budget in minutes (total)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (total)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="default auto")
+    p.add_argument("--seed", type=int, default=None, help="random seed of a new run (default 0)")
+    p.add_argument("--image-scale", type=float, default=None, help="resize the images by this factor")
+    p.add_argument("--no-early-stop", action="store_true", help="do not stop when held-out PSNR plateaus")
+    p.add_argument("--fresh", action="store_true", help="discard an existing model and start over")
+    p.add_argument("--final-eval", action="store_true", help="PSNR and SSIM of every held-out view at the end")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("render", help="render an image of a trained project",
+                       description="Render a training view (--view) or any camera (--pose) of a trained project.")
+    p.add_argument("project", help="project folder with a trained model")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--view", type=int, help="index of one of the project's cameras")
+    src.add_argument("--pose", help='JSON file: {"c2w": 4x4 (capture frame, OpenCV axes), '
+                     '"intrinsics": {width, height, fx, fy, cx, cy} (optional: camera 0\'s)}')
+    p.add_argument("-o", "--out", required=True, help="output image (.png; .npy for raw depth)")
+    p.add_argument("--what", choices=("rgb", "depth", "accumulation"), default="rgb")
+    p.add_argument("--scale", type=float, default=1.0, help="resolution factor (0.5 = half size)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.set_defaults(func=cmd_render)
+
+
+# ---------------------------------------------------------------------------------- train
+def _train_config(args: argparse.Namespace, model_dir: Path):
+    from cloudstudio.io.errors import InputError
+    from cloudstudio.nerf import checkpoint as ckpt
+    from cloudstudio.nerf.trainer import TrainConfig
+
+    if ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
+        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"),
+                                    str(model_dir / ckpt.CONFIG_NAME))
+        if args.preset is not None and args.preset != cfg.preset:
+            raise InputError(f"The model in '{model_dir}' was trained with --preset {cfg.preset}.",
+                             f"Resume it without --preset, or pass --fresh to start over with {args.preset}.")
+    else:
+        cfg = TrainConfig.for_preset(args.preset or "nerfacto")
+        if args.seed is not None:
+            cfg.seed = args.seed
+        if args.image_scale is not None:
+            cfg.image_scale = args.image_scale
+    for name in ("minutes", "max_steps", "device"):
+        if getattr(args, name) is not None:
+            setattr(cfg, name, getattr(args, name))
+    if args.no_early_stop:
+        cfg.early_stop = False
+    return cfg
+
+
+def build_trainer(project: Path, cfg, control=None):
+    """Trainer for a project: its scene, train/held-out split, model frame and model folder."""
+    from cloudstudio.nerf.data import RayDataset, load_project_scene, model_similarity
+    from cloudstudio.nerf.trainer import Trainer
+
+    scene = load_project_scene(project)
+    to_model = model_similarity(scene)
+    train = RayDataset(scene, scene.train_indices, to_model, cfg.image_scale)
+    held = RayDataset(scene, scene.test_indices, to_model, cfg.image_scale) if scene.test_indices else None
+    return Trainer(cfg, train, held, project / "model", control)
+
+
+class _ProgressBar:
+    """tqdm bar on stderr fed with trainer Progress (on the training thread = main thread)."""
+
+    def __init__(self, total: int, initial: int, enabled: bool) -> None:
+        from tqdm import tqdm
+        self.bar = tqdm(total=total, initial=initial, desc="Training", unit="step", file=sys.stderr,
+                        dynamic_ncols=True, disable=not enabled)
+
+    def __call__(self, p) -> None:
+        self.bar.n = p.step
+        post = {"loss": f"{p.loss:.4f}", "psnr": f"{p.psnr:.2f}", "eta": f"{p.eta_seconds / 60:.1f}min"}
+        if p.eval_psnr is not None:
+            post["test_psnr"] = f"{p.eval_psnr:.2f}"
+        self.bar.set_postfix(post, refresh=True)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import shutil
+    import signal
+
+    from cloudstudio.nerf.evaluate import evaluate_views
+    from cloudstudio.nerf.trainer import StopReason, TrainControl
+
+    project = Path(args.project)
+    model_dir = project / "model"
+    if args.fresh and model_dir.exists():
+        shutil.rmtree(model_dir)
+    cfg = _train_config(args, model_dir)
+    control = TrainControl()
+    trainer = build_trainer(project, cfg, control)
+    resumed = trainer.resume()
+    print(f"{'Resuming at step ' + str(trainer.step_count) if resumed else 'Starting'}: preset {cfg.preset}, "
+          f"{len(trainer.train_data)} training views, device {trainer.device}", file=sys.stderr)
+
+    def on_sigint(signum, frame):
+        if control.cancelled:
+            raise KeyboardInterrupt
+        print("\nStopping after this step and saving (Ctrl-C again to abort)...", file=sys.stderr)
+        control.cancel()
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    bar = _ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet)
+    try:
+        summary = trainer.run(bar)
+    finally:
+        bar.bar.close()
+        signal.signal(signal.SIGINT, previous)
+    psnr = "n/a" if summary.eval_psnr is None else f"{summary.eval_psnr:.2f} dB"
+    print(f"Stopped ({summary.reason.value}) at step {summary.steps} after {summary.seconds / 60:.1f} min "
+          f"of training; held-out PSNR {psnr}. Model: {model_dir}")
+    if args.final_eval and trainer.eval_data is not None:
+        scores = evaluate_views(trainer.model, trainer.eval_data)
+        print(f"Held-out views: PSNR {scores.mean_psnr:.2f} dB, SSIM {scores.mean_ssim:.4f}")
+    return 130 if summary.reason is StopReason.CANCELLED else 0
+
+
+# --------------------------------------------------------------------------------- render
+def _camera(args: argparse.Namespace, project: Path):
+    from cloudstudio.io.cameras import Intrinsics
+    from cloudstudio.io.errors import InputError
+    from cloudstudio.nerf.data import load_project_scene
+
+    scene = load_project_scene(project)
+    if args.view is not None:
+        if not 0 <= args.view < len(scene):
+            raise InputError(f"--view {args.view} does not exist: the project has {len(scene)} cameras.",
+                             f"Use a number from 0 to {len(scene) - 1}.")
+        return scene.intrinsics[args.view], scene.c2w[args.view]
+    try:
+        doc = json.loads(Path(args.pose).read_text(encoding="utf-8"))
+        import numpy as np
+        c2w = np.asarray(doc["c2w"], np.float64).reshape(4, 4)
+        intr = Intrinsics.from_dict(doc["intrinsics"]) if "intrinsics" in doc else scene.intrinsics[0]
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"Cannot read the pose file '{args.pose}' ({exc}).",
+                         'Give a JSON file like {"c2w": [[...4 numbers...] x4], "intrinsics": {...}}.') from exc
+    return intr, c2w
+
+
+def encode_output(view, what: str, suffix: str) -> bytes:
+    """Bytes of the chosen output (see module docstring for the depth encoding)."""
+    import numpy as np
+    from PIL import Image
+
+    arr = getattr(view, what)
+    if suffix == ".npy":
+        buf = io.BytesIO()
+        np.save(buf, arr.astype(np.float32))
+        return buf.getvalue()
+    if what == "rgb":
+        img = Image.fromarray(np.round(arr * 255).astype(np.uint8), "RGB")
+    elif what == "depth":
+        img = Image.fromarray(np.clip(np.round(arr * 1000), 0, 65535).astype(np.uint16))
+    else:
+        img = Image.fromarray(np.round(np.clip(arr, 0, 1) * 255).astype(np.uint8), "L")
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from cloudstudio.io.atomic import atomic_write_bytes
+    from cloudstudio.io.errors import InputError
+    from cloudstudio.nerf.render_api import TrainedModel, render_view
+
+    if not args.scale > 0:
+        raise InputError(f"--scale must be positive, got {args.scale}.", "Use e.g. --scale 0.5 for half size.")
+    project, out = Path(args.project), Path(args.out)
+    intr, c2w = _camera(args, project)
+    tm = TrainedModel.load(project / "model", args.device)
+    if args.scale != 1.0:
+        intr = intr.scaled(args.scale)
+    view = render_view(tm, intr, c2w)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, encode_output(view, args.what, out.suffix.lower()))
+    print(f"Wrote {args.what} {intr.width}x{intr.height} of step {tm.step} to {out}")
+    return 0

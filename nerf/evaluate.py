@@ -1,0 +1,110 @@
+"""Image quality: PSNR and SSIM, and the held-out evaluation of a trained model.
+
+Images are (H, W, 3) float arrays (numpy or torch) with values in [0, 1] (data range 1).
+PSNR = -10 log10(MSE) in dB over all pixels and channels (inf for identical images).
+SSIM is Wang et al. 2004 as skimage's ``structural_similarity(gaussian_weights=True, sigma=1.5,
+use_sample_covariance=False, data_range=1)`` computes it: an 11x11 Gaussian window (sigma 1.5,
+normalised to sum 1), K1 = 0.01, K2 = 0.03, C = (K * data_range)^2, the SSIM map evaluated only
+where the window fits inside the image ("valid" region; skimage filters the whole image then
+crops the same 5-pixel border), averaged over that region and the channels.
+Hand-written in torch (a few lines; skimage is not a dependency) so it also runs on a GPU tensor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+WIN = 11
+SIGMA = 1.5
+K1, K2 = 0.01, 0.03
+
+
+def psnr_from_mse(mse: float) -> float:
+    return math.inf if mse <= 0 else -10.0 * math.log10(mse)
+
+
+def _as_tensor(x) -> torch.Tensor:
+    return x.detach().double() if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x), dtype=torch.float64)
+
+
+def _check_pair(pred: torch.Tensor, target: torch.Tensor) -> None:
+    if pred.shape != target.shape or pred.ndim != 3:
+        raise ValueError(f"expected two (H, W, C) images of one shape, got {tuple(pred.shape)} and "
+                         f"{tuple(target.shape)}")
+
+
+def psnr(pred, target) -> float:
+    """PSNR in dB of two (H, W, C) images in [0, 1]."""
+    p, t = _as_tensor(pred), _as_tensor(target)
+    _check_pair(p, t)
+    return psnr_from_mse(float(torch.mean((p - t.to(p.device)) ** 2)))
+
+
+def gaussian_window(size: int = WIN, sigma: float = SIGMA) -> torch.Tensor:
+    """(size, size) float64 Gaussian normalised to sum 1."""
+    r = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    g = torch.exp(-(r**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return g[:, None] * g[None, :]
+
+
+def ssim_map(pred, target, data_range: float = 1.0) -> torch.Tensor:
+    """SSIM map (C, H - 10, W - 10) float64 of two (H, W, C) images (H, W >= 11)."""
+    p, t = _as_tensor(pred), _as_tensor(target)
+    _check_pair(p, t)
+    if p.shape[0] < WIN or p.shape[1] < WIN:
+        raise ValueError(f"SSIM needs images of at least {WIN}x{WIN} pixels, got {tuple(p.shape[:2])}")
+    c = p.shape[2]
+    x = p.permute(2, 0, 1)[None]  # (1, C, H, W)
+    y = t.to(p.device).permute(2, 0, 1)[None]
+    w = gaussian_window().to(p.device).expand(c, 1, WIN, WIN)
+
+    def filt(z: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.conv2d(z, w, groups=c)
+
+    mx, my = filt(x), filt(y)
+    vx, vy, cxy = filt(x * x) - mx * mx, filt(y * y) - my * my, filt(x * y) - mx * my
+    c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return s[0]
+
+
+def ssim(pred, target, data_range: float = 1.0) -> float:
+    """Mean SSIM of two (H, W, C) images in [0, data_range]."""
+    return float(ssim_map(pred, target, data_range).mean())
+
+
+@dataclass
+class ViewScores:
+    psnr: list[float]
+    ssim: list[float]
+
+    @property
+    def mean_psnr(self) -> float:
+        return float(np.mean(self.psnr))
+
+    @property
+    def mean_ssim(self) -> float:
+        return float(np.mean(self.ssim))
+
+
+def evaluate_views(model, data, chunk: int | None = None, max_views: int | None = None) -> ViewScores:
+    """PSNR and SSIM of every image of ``data`` (a RayDataset, usually the held-out views) rendered
+    by ``model`` in eval mode."""
+    from cloudstudio.nerf.model import render_in_chunks
+
+    device = next(model.parameters()).device
+    scores = ViewScores([], [])
+    for k in range(len(data) if max_views is None else min(max_views, len(data))):
+        b = data.image_rays(k).to(device)
+        out = render_in_chunks(model, model.make_rays(b.origins, b.directions, None), chunk)
+        intr = data.intrinsics[k]
+        img = out.rgb.reshape(intr.height, intr.width, 3).clamp(0, 1)
+        gt = data.image(k)
+        scores.psnr.append(psnr(img, gt))
+        scores.ssim.append(ssim(img, gt))
+    return scores

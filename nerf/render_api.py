@@ -1,0 +1,128 @@
+"""Render a trained model from any camera: whole frames in chunks, or progressively (1/8 .. 1).
+
+Inputs are in CAPTURE coordinates and the cloudstudio.io.cameras convention (c2w (4, 4) float64,
+OpenCV axes, pixel-corner origin, ``Intrinsics``), what the CLI's --view/--pose and the editor
+hold; the pose is taken into the model frame with the checkpoint's similarity ``to_model``.
+Lens distortion is ignored: the renderer draws the ideal pinhole image of ``intr``.
+
+Outputs (``RenderedView``): rgb (H, W, 3) float32 in [0, 1]; depth (H, W) float32, nerfacto's
+median depth as a DISTANCE ALONG THE RAY in capture units (model depth / scale; not z-depth:
+multiply by the ray's cos angle to the optical axis for that); accumulation (H, W) float32 in
+[0, 1]. A chunked render equals a whole-image one (tested); chunk size only bounds memory.
+
+Thread affinity: rendering runs on the caller's thread. A ``TrainedModel`` is a snapshot
+(``from_trainer`` copies the weights), so a viewer thread can render while a trainer thread keeps
+training its own model; never render the trainer's live model from another thread (eval mode
+would leak into its training step). ``cancel`` (a threading.Event) is checked between chunks.
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from cloudstudio.io.cameras import Intrinsics
+from cloudstudio.nerf import checkpoint as ckpt
+from cloudstudio.nerf.data import camera_rays
+from cloudstudio.nerf.model import NerfactoModel, render_in_chunks
+
+PROGRESSIVE_FRACTIONS = (1 / 8, 1 / 4, 1 / 2, 1.0)
+
+
+@dataclass
+class RenderedView:
+    rgb: np.ndarray
+    depth: np.ndarray
+    accumulation: np.ndarray
+
+
+@dataclass
+class TrainedModel:
+    """A model in eval mode with the capture -> model similarity it was trained in."""
+
+    model: NerfactoModel
+    to_model: np.ndarray  # (4, 4)
+    step: int = 0
+
+    @property
+    def scale(self) -> float:
+        """Model units per capture unit."""
+        return float(np.cbrt(np.linalg.det(self.to_model[:3, :3])))
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    @classmethod
+    def load(cls, model_dir: Path | str, device: str = "auto") -> "TrainedModel":
+        """The latest checkpoint of model_dir (PROJECT/model)."""
+        from cloudstudio.nerf.trainer import TrainConfig, resolve_device
+        dev = resolve_device(device)
+        state = ckpt.load_checkpoint(model_dir, map_location=str(dev))
+        cfg = TrainConfig.from_json(state["config_json"], f"{model_dir}/{ckpt.CHECKPOINT_NAME}")
+        model = NerfactoModel(cfg.model, num_images=int(state["num_images"]))
+        model.load_state_dict(state["model"])
+        return cls(model.to(dev).eval(), np.asarray(state["to_model"], np.float64), int(state["step"]))
+
+    @classmethod
+    def from_trainer(cls, trainer) -> "TrainedModel":
+        """A snapshot of a trainer's current model (safe to render on another thread)."""
+        model = copy.deepcopy(trainer.model).eval()
+        return cls(model, trainer.train_data.to_model.copy(), trainer.step_count)
+
+    def pose_to_model(self, c2w: np.ndarray) -> np.ndarray:
+        """Capture-frame c2w (4, 4) -> model-frame c2w (rotation kept rigid, centre moved)."""
+        c2w = np.asarray(c2w, np.float64)
+        if c2w.shape != (4, 4) or not np.isfinite(c2w).all():
+            raise ValueError(f"c2w must be a finite (4, 4) matrix, got shape {c2w.shape}")
+        T = self.to_model
+        out = np.eye(4)
+        out[:3, :3] = (T[:3, :3] / self.scale) @ c2w[:3, :3]
+        out[:3, 3] = T[:3, :3] @ c2w[:3, 3] + T[:3, 3]
+        return out
+
+
+def render_view(tm: TrainedModel, intr: Intrinsics, c2w: np.ndarray, chunk: int | None = None,
+                cancel: threading.Event | None = None) -> RenderedView | None:
+    """Render the camera (intr, capture-frame c2w); None when ``cancel`` was set meanwhile."""
+    intr = intr.without_distortion()
+    o, d = camera_rays(intr, tm.pose_to_model(c2w))
+    dev = tm.device
+    rays = tm.model.make_rays(o.to(dev), d.to(dev))
+    chunk = chunk or tm.model.cfg.eval_num_rays_per_chunk
+    rgb, depth, acc = [], [], []
+    for i in range(0, len(rays), chunk):
+        if cancel is not None and cancel.is_set():
+            return None
+        out = render_in_chunks(tm.model, rays[i:i + chunk], chunk)
+        rgb.append(out.rgb)
+        depth.append(out.depth)
+        acc.append(out.accumulation)
+    h, w = intr.height, intr.width
+    return RenderedView(torch.cat(rgb).clamp(0, 1).reshape(h, w, 3).float().cpu().numpy(),
+                        (torch.cat(depth) / tm.scale).reshape(h, w).float().cpu().numpy(),
+                        torch.cat(acc).reshape(h, w).float().cpu().numpy())
+
+
+def progressive_sizes(intr: Intrinsics, fractions=PROGRESSIVE_FRACTIONS) -> list[tuple[int, int]]:
+    """(width, height) of each progressive pass (at least 1x1)."""
+    return [(max(1, round(intr.width * f)), max(1, round(intr.height * f))) for f in fractions]
+
+
+def progressive_render(tm: TrainedModel, intr: Intrinsics, c2w: np.ndarray, fractions=PROGRESSIVE_FRACTIONS,
+                       chunk: int | None = None, cancel: threading.Event | None = None
+                       ) -> Iterator[tuple[float, RenderedView]]:
+    """Yield (fraction, view) coarse to fine; stops early (no more yields) once ``cancel`` is set,
+    so a viewer whose camera moved can start over at 1/8."""
+    for f, (w, h) in zip(fractions, progressive_sizes(intr, fractions)):
+        small = intr.scaled(w / intr.width, h / intr.height)
+        view = render_view(tm, small, c2w, chunk, cancel)
+        if view is None:
+            return
+        yield f, view

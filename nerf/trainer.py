@@ -1,0 +1,372 @@
+"""The nerfacto trainer: a headless job with a JSON config, step / pause / cancel / checkpoint / resume.
+
+``TrainConfig`` (JSON-serialisable; it embeds the model's NerfactoConfig, whose
+``max_num_iterations``, ``steps_per_eval_batch``, ``steps_per_save`` and ray batch size are the
+schedule, so no default is written twice) fully describes a run; with the same config, data and
+seed a run is reproducible, and one resumed from a checkpoint continues bit for bit as if it had
+never stopped (parameters, optimiser and scheduler states, sampler counters and both RNG states
+are saved; tested).
+
+Robustness: a non-finite loss skips the step (no update, step count unchanged);
+``max_nonfinite_in_a_row`` of them in a row roll the model back to the last good checkpoint
+(PROJECT/model/checkpoint.pt, or an in-memory snapshot without a model folder) and re-seed the
+batch RNG so the same batch is not drawn again; more than ``max_rollbacks`` raise TrainingDiverged.
+Early stop: every ``steps_per_eval_batch`` steps the PSNR of a fixed set of held-out rays is
+measured; the run stops when it has not improved by ``plateau_min_delta_db`` for
+``plateau_patience`` evaluations. ``minutes`` bounds the total training time of the model (it
+accumulates across resumes, like the step count).
+
+Callbacks: ``add_callback(CallbackPoint.BEFORE_STEP, fn)`` etc., ``fn(trainer, step)``; the model's
+proposal annealing and update schedule are registered this way. Mixed precision (bf16 autocast)
+is used on CUDA only: its accuracy on CPU has not been measured yet.
+
+Threads: ``run``/``step`` run on one worker thread (any); ``TrainControl.pause/resume/cancel`` may
+be called from any thread; callbacks and ``on_progress`` run on the worker thread.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+
+from cloudstudio.nerf import checkpoint as ckpt
+from cloudstudio.nerf.config import NerfactoConfig, config_from_dict, preset
+from cloudstudio.nerf.data import RayBatch, RayDataset
+from cloudstudio.nerf.evaluate import psnr_from_mse
+from cloudstudio.nerf.model import NerfactoModel, render_in_chunks
+from cloudstudio.nerf.optim import build_optimizers
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "nerfacto"
+    model: NerfactoConfig = field(default_factory=NerfactoConfig)
+    seed: int = 0
+    max_steps: int | None = None  # None: model.max_num_iterations
+    minutes: float | None = None  # total training-time budget; None: no limit
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    image_scale: float = 1.0  # images resized by this factor at load
+    eval_rays: int = 4096  # fixed held-out rays measured every model.steps_per_eval_batch steps
+    early_stop: bool = True
+    plateau_patience: int = 5  # evaluations without improvement before stopping
+    plateau_min_delta_db: float = 0.05
+    save_every_minutes: float = 5.0  # also save this often (model.steps_per_save can be far apart on a CPU)
+    max_nonfinite_in_a_row: int = 3
+    max_rollbacks: int = 5
+
+    @classmethod
+    def for_preset(cls, name: str, **overrides) -> "TrainConfig":
+        return cls(preset=name, model=preset(name), **overrides)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "train config") -> "TrainConfig":
+        return config_from_dict(cls, json.loads(text), source)
+
+    @property
+    def total_steps(self) -> int:
+        return self.model.max_num_iterations if self.max_steps is None else self.max_steps
+
+
+class CallbackPoint(Enum):
+    BEFORE_STEP = "before_step"
+    AFTER_STEP = "after_step"
+    AFTER_EVAL = "after_eval"
+    AFTER_SAVE = "after_save"
+
+
+class StopReason(Enum):
+    MAX_STEPS = "max_steps"
+    TIME_BUDGET = "time_budget"
+    PLATEAU = "plateau"
+    CANCELLED = "cancelled"
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss stayed non-finite after every allowed rollback."""
+
+
+class TrainControl:
+    """Pause / resume / cancel for a running trainer (Events, so no polling; any thread)."""
+
+    def __init__(self) -> None:
+        self._cancel = threading.Event()
+        self._running = threading.Event()
+        self._running.set()
+
+    def cancel(self) -> None:
+        self._cancel.set()
+        self._running.set()  # wake a paused worker so it can stop
+
+    def pause(self) -> None:
+        self._running.clear()
+
+    def resume(self) -> None:
+        self._running.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    @property
+    def paused(self) -> bool:
+        return not self._running.is_set()
+
+    def wait_while_paused(self, timeout: float | None = None) -> bool:
+        return self._running.wait(timeout)
+
+
+@dataclass
+class StepResult:
+    step: int  # steps completed after this call
+    loss: float
+    psnr: float  # of this training batch (rgb term only)
+    skipped: bool = False
+
+
+@dataclass
+class Progress:
+    step: int
+    total_steps: int
+    loss: float
+    psnr: float
+    eval_psnr: float | None
+    seconds: float
+    eta_seconds: float
+    rays_per_second: float
+
+
+@dataclass
+class TrainSummary:
+    reason: StopReason
+    steps: int
+    seconds: float
+    eval_psnr: float | None
+    history: list[list[float]]  # [step, seconds, eval psnr]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        from cloudstudio.io.errors import InputError
+        raise InputError("--device cuda was asked for, but this machine has no usable CUDA GPU.",
+                         "Use --device auto or cpu.")
+    return torch.device(name)
+
+
+class Trainer:
+    """Trains one NerfactoModel on ``train_data``; ``eval_data`` (held-out views) drives early stop."""
+
+    def __init__(self, cfg: TrainConfig, train_data: RayDataset, eval_data: RayDataset | None = None,
+                 model_dir: Path | str | None = None, control: TrainControl | None = None) -> None:
+        self.cfg = cfg
+        self.train_data, self.eval_data = train_data, eval_data
+        self.model_dir = None if model_dir is None else Path(model_dir)
+        self.control = control or TrainControl()
+        self.device = resolve_device(cfg.device)
+        torch.manual_seed(cfg.seed)  # parameter initialisation
+        self.model = NerfactoModel(cfg.model, num_images=len(train_data)).to(self.device)
+        self.model.train()
+        self.optimizers = build_optimizers(self.model.param_groups(), cfg.model.optim)
+        self.batch_rng = torch.Generator().manual_seed(cfg.seed)  # pixel choice (CPU: images live there)
+        self.sample_rng = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)  # jitter
+        self.step_count, self.train_seconds = 0, 0.0
+        self.best_psnr, self.evals_since_best, self.last_eval_psnr = -math.inf, 0, None
+        self.nonfinite_in_a_row, self.rollbacks = 0, 0
+        self.history: list[list[float]] = []
+        self._callbacks: dict[CallbackPoint, list[Callable[["Trainer", int], None]]] = {p: [] for p in CallbackPoint}
+        self.add_callback(CallbackPoint.BEFORE_STEP, lambda t, step: t.model.before_step(step))
+        self.add_callback(CallbackPoint.AFTER_STEP, lambda t, step: t.model.after_step(step))
+        self._eval_batch = self._fixed_eval_rays()
+        self._recent = deque(maxlen=20)  # seconds of recent steps, for the ETA
+        self._snapshot = self.state_dict() if self.model_dir is None else None
+        self._last_save_time = time.monotonic()
+
+    # ------------------------------------------------------------------ callbacks, state
+    def add_callback(self, point: CallbackPoint, fn: Callable[["Trainer", int], None]) -> None:
+        self._callbacks[point].append(fn)
+
+    def _fire(self, point: CallbackPoint, step: int) -> None:
+        for fn in self._callbacks[point]:
+            fn(self, step)
+
+    def _fixed_eval_rays(self) -> RayBatch:
+        data = self.eval_data if self.eval_data is not None else self.train_data
+        return data.sample(self.cfg.eval_rays, torch.Generator().manual_seed(self.cfg.seed + 12345))
+
+    def state_dict(self) -> dict:
+        """Everything a resume needs; only tensors, numbers, strings, lists and dicts."""
+        return {
+            "config_json": self.cfg.to_json(), "step": self.step_count, "train_seconds": self.train_seconds,
+            "num_images": len(self.train_data), "to_model": self.train_data.to_model.tolist(),
+            "model": self.model.state_dict(),
+            "optimizers": {k: o.state_dict() for k, (o, _s) in self.optimizers.items()},
+            "schedulers": {k: s.state_dict() for k, (_o, s) in self.optimizers.items()},
+            "rng": {"batch": self.batch_rng.get_state(), "sample": self.sample_rng.get_state()},
+            "trainer": {"best_psnr": self.best_psnr if math.isfinite(self.best_psnr) else None,
+                        "evals_since_best": self.evals_since_best, "last_eval_psnr": self.last_eval_psnr,
+                        "rollbacks": self.rollbacks, "history": [list(h) for h in self.history]},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        for k, (opt, sched) in self.optimizers.items():
+            opt.load_state_dict(state["optimizers"][k])
+            sched.load_state_dict(state["schedulers"][k])
+        self.batch_rng.set_state(state["rng"]["batch"].cpu())
+        self.sample_rng.set_state(state["rng"]["sample"].cpu())
+        self.step_count, self.train_seconds = int(state["step"]), float(state["train_seconds"])
+        tr = state["trainer"]
+        self.best_psnr = -math.inf if tr["best_psnr"] is None else float(tr["best_psnr"])
+        self.evals_since_best, self.last_eval_psnr = int(tr["evals_since_best"]), tr["last_eval_psnr"]
+        self.rollbacks, self.history = int(tr["rollbacks"]), [list(h) for h in tr["history"]]
+
+    def save(self) -> None:
+        """Checkpoint now (to model_dir, else to the in-memory rollback snapshot)."""
+        state = self.state_dict()
+        if self.model_dir is None:
+            self._snapshot = copy.deepcopy(state)
+        else:
+            ckpt.write_config(self.model_dir, self.cfg.to_json())
+            ckpt.save_checkpoint(self.model_dir, state, {
+                "step": self.step_count, "train_seconds": round(self.train_seconds, 3),
+                "eval_psnr": self.last_eval_psnr, "preset": self.cfg.preset,
+                "to_model": self.train_data.to_model.tolist()})
+        self._last_save_time = time.monotonic()
+        self._fire(CallbackPoint.AFTER_SAVE, self.step_count)
+
+    def resume(self) -> bool:
+        """Load model_dir's checkpoint if there is one; True when resumed."""
+        if self.model_dir is None or not ckpt.has_checkpoint(self.model_dir):
+            return False
+        self.load_state_dict(ckpt.load_checkpoint(self.model_dir, map_location=str(self.device)))
+        return True
+
+    def _rollback(self) -> None:
+        self.rollbacks += 1
+        if self.rollbacks > self.cfg.max_rollbacks:
+            raise TrainingDiverged(f"the loss was not finite after {self.cfg.max_rollbacks} rollbacks "
+                                   f"(step {self.step_count})")
+        rollbacks = self.rollbacks
+        if self.model_dir is not None and ckpt.has_checkpoint(self.model_dir):
+            self.load_state_dict(ckpt.load_checkpoint(self.model_dir, map_location=str(self.device)))
+        elif self._snapshot is not None:
+            self.load_state_dict(copy.deepcopy(self._snapshot))
+        else:
+            raise TrainingDiverged("the loss is not finite and there is no checkpoint to roll back to")
+        self.rollbacks = rollbacks
+        self.batch_rng.manual_seed(self.cfg.seed + 7919 * rollbacks)  # do not redraw the same batches
+        self.nonfinite_in_a_row = 0
+
+    # ------------------------------------------------------------------ one step
+    def _zero_grad(self) -> None:
+        for opt, _s in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+
+    def step(self) -> StepResult:
+        """One optimisation step (or a skipped one when the loss is not finite)."""
+        t0 = time.perf_counter()
+        step = self.step_count
+        self._fire(CallbackPoint.BEFORE_STEP, step)
+        batch = self.train_data.sample(self.cfg.model.train_num_rays_per_batch, self.batch_rng).to(self.device)
+        rays = self.model.make_rays(batch.origins, batch.directions, batch.camera_indices)
+        use_amp = self.cfg.model.mixed_precision and self.device.type == "cuda"
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=use_amp):
+            out = self.model(rays, generator=self.sample_rng)
+        terms = self.model.losses(out, batch.rgb)
+        loss = terms.total
+        self._zero_grad()
+        if not bool(torch.isfinite(loss)):
+            self.nonfinite_in_a_row += 1
+            if self.nonfinite_in_a_row >= self.cfg.max_nonfinite_in_a_row:
+                self._rollback()
+            return StepResult(self.step_count, float("nan"), float("nan"), skipped=True)
+        self.nonfinite_in_a_row = 0
+        loss.backward()
+        for opt, sched in self.optimizers.values():
+            opt.step()
+            sched.step()
+        self.step_count += 1
+        self._fire(CallbackPoint.AFTER_STEP, step)
+        dt = time.perf_counter() - t0
+        self.train_seconds += dt
+        self._recent.append(dt)
+        return StepResult(self.step_count, float(loss.detach()), psnr_from_mse(float(terms.rgb.detach())))
+
+    def evaluate(self) -> float:
+        """PSNR (dB) of the fixed held-out rays (eval mode: average appearance, no pose refinement)."""
+        b = self._eval_batch.to(self.device)
+        rays = self.model.make_rays(b.origins, b.directions, None)
+        out = render_in_chunks(self.model, rays, self.cfg.model.eval_num_rays_per_chunk)
+        return psnr_from_mse(float(torch.mean((out.rgb - b.rgb) ** 2)))
+
+    # ------------------------------------------------------------------ the loop
+    def _eval_and_check_plateau(self) -> bool:
+        value = self.evaluate()
+        self.last_eval_psnr = value
+        self.history.append([self.step_count, round(self.train_seconds, 3), value])
+        if value > self.best_psnr + self.cfg.plateau_min_delta_db:
+            self.best_psnr, self.evals_since_best = value, 0
+        else:
+            self.evals_since_best += 1
+        self._fire(CallbackPoint.AFTER_EVAL, self.step_count)
+        return self.cfg.early_stop and self.evals_since_best >= self.cfg.plateau_patience
+
+    def progress(self, last: StepResult) -> Progress:
+        per_step = float(np.median(self._recent)) if self._recent else 0.0
+        eta = per_step * max(self.cfg.total_steps - self.step_count, 0)
+        if self.cfg.minutes is not None:
+            eta = min(eta, max(self.cfg.minutes * 60 - self.train_seconds, 0.0))
+        rays = self.cfg.model.train_num_rays_per_batch / per_step if per_step > 0 else 0.0
+        return Progress(self.step_count, self.cfg.total_steps, last.loss, last.psnr, self.last_eval_psnr,
+                        self.train_seconds, eta, rays)
+
+    def _stop_reason(self) -> StopReason | None:
+        if self.control.cancelled:
+            return StopReason.CANCELLED
+        if self.step_count >= self.cfg.total_steps:
+            return StopReason.MAX_STEPS
+        if self.cfg.minutes is not None and self.train_seconds >= self.cfg.minutes * 60:
+            return StopReason.TIME_BUDGET
+        return None
+
+    def run(self, on_progress: Callable[[Progress], None] | None = None) -> TrainSummary:
+        """Train until max steps, the time budget, a plateau or cancel; checkpoint at the end."""
+        if self.model_dir is not None and not ckpt.has_checkpoint(self.model_dir):
+            self.save()  # there is always a last good checkpoint to roll back to
+        m = self.cfg.model
+        reason = self._stop_reason()
+        while reason is None:
+            self.control.wait_while_paused()
+            if self.control.cancelled:
+                reason = StopReason.CANCELLED
+                break
+            result = self.step()
+            if not result.skipped:
+                if m.steps_per_eval_batch > 0 and self.step_count % m.steps_per_eval_batch == 0:
+                    if self._eval_and_check_plateau():
+                        reason = StopReason.PLATEAU
+                due = time.monotonic() - self._last_save_time > self.cfg.save_every_minutes * 60
+                if (m.steps_per_save > 0 and self.step_count % m.steps_per_save == 0) or due:
+                    self.save()
+            if on_progress is not None:
+                on_progress(self.progress(result))
+            reason = reason or self._stop_reason()
+        self.save()
+        return TrainSummary(reason, self.step_count, self.train_seconds, self.last_eval_psnr,
+                            [list(h) for h in self.history])
