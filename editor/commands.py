@@ -25,10 +25,10 @@ are immutable; any thread may use them (the EditorState that holds the stack is 
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import PurePosixPath
-from typing import Any, Callable, ClassVar, Mapping, Union
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -92,7 +92,7 @@ class SceneEdits:
 
     deleted: frozenset[int] = frozenset()
     placements: Mapping[int, tuple[float, ...]] = field(default_factory=dict)
-    added: Mapping[int, "AddObject"] = field(default_factory=dict)
+    added: Mapping[int, AddObject] = field(default_factory=dict)
     used_ids: frozenset[int] = frozenset()  # ids ever added (an id is never reused)
 
     def placement(self, object_id: int) -> tuple[float, ...]:
@@ -187,7 +187,7 @@ class AddObject:
         return tr("edit.add", name=self.name)
 
 
-EditRecord = Union[DeleteObject, MoveObject, AddObject]
+EditRecord = DeleteObject | MoveObject | AddObject
 _BY_OP: dict[str, type] = {c.op: c for c in (DeleteObject, MoveObject, AddObject)}
 
 
@@ -203,9 +203,9 @@ def record_to_json(record: EditRecord) -> dict[str, Any]:
 
 
 def record_from_json(item: Any) -> EditRecord:
-    """One record from its JSON form; ValueError saying what is wrong (see module docstring)."""
+    """One record from its JSON form; ValueError or TypeError saying what is wrong."""
     if not isinstance(item, dict):
-        raise ValueError(f"it is a {type(item).__name__}, not an object")
+        raise TypeError(f"it is a {type(item).__name__}, not an object")
     cls = _BY_OP.get(item.get("op"))  # type: ignore[arg-type]
     if cls is None:
         raise ValueError(f"unknown op {item.get('op')!r} (known: {', '.join(_BY_OP)})")
@@ -240,24 +240,24 @@ class EditStack:
     def can_redo(self) -> bool:
         return bool(self.undone)
 
-    def do(self, record: EditRecord) -> "EditStack":
+    def do(self, record: EditRecord) -> EditStack:
         """Apply `record`; clears the redo list. ValueError when it cannot apply (a UI bug)."""
         reason = record.why_not(self.scene())
         if reason:
             raise ValueError(f"cannot {record.op}: {reason}")
         return EditStack(self.done + (record,), ())
 
-    def undo(self) -> "EditStack":
+    def undo(self) -> EditStack:
         if not self.done:
             raise ValueError("nothing to undo")
         return EditStack(self.done[:-1], self.undone + (self.done[-1],))
 
-    def redo(self) -> "EditStack":
+    def redo(self) -> EditStack:
         if not self.undone:
             raise ValueError("nothing to redo")
         return EditStack(self.done + (self.undone[-1],), self.undone[:-1])
 
-    def with_checkpoint(self, checkpoint: str) -> "EditStack":
+    def with_checkpoint(self, checkpoint: str) -> EditStack:
         """The top record marked as applied by the nerf side, its model saved at `checkpoint`."""
         if not self.done:
             raise ValueError("no edit to attach a checkpoint to")
@@ -275,7 +275,7 @@ class EditStack:
         return [record_to_json(r) for r in self.done]
 
     @classmethod
-    def from_json(cls, items: Any, source: str = "project.json") -> "EditStack":
+    def from_json(cls, items: Any, source: str = "project.json") -> EditStack:
         """Rebuild from project.json's "edits"; ProjectError naming `source` and the entry."""
         if not isinstance(items, list):
             raise ProjectError(f"The project file '{source}' is damaged: \"edits\" is not a list.", _FIX)

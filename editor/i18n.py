@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import json
 import string
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from cloudstudio.io.errors import InputError
 
@@ -80,7 +81,7 @@ class Translator:
         return key in self.texts
 
 
-@lru_cache(maxsize=None)
+@cache
 def translator(language: str = DEFAULT_LANGUAGE) -> Translator:
     """The shared Translator of `language` (catalogues are read once per process)."""
     texts = load_catalogue(language)

@@ -33,8 +33,9 @@ import queue
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Protocol, Union
+from typing import Any, Protocol
 
 from cloudstudio.editor import i18n
 from cloudstudio.io.errors import UserError
@@ -148,7 +149,7 @@ class JobFailed:
     error: JobError
 
 
-JobEvent = Union[JobStarted, JobProgress, JobPaused, JobFinished, JobCancelled, JobFailed]
+JobEvent = JobStarted | JobProgress | JobPaused | JobFinished | JobCancelled | JobFailed
 PHASES = ("running", "paused", "finished", "cancelled", "failed")
 
 

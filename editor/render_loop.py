@@ -44,8 +44,9 @@ RequestRender to a render job, whose result comes back through the bridge as Ren
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Union
+from typing import Any
 
 
 class Phase(enum.Enum):
@@ -96,7 +97,7 @@ class RenderFailed:
     message: str
 
 
-Event = Union[CameraMoved, Tick, FieldUpdated, RenderDone, RenderFailed]
+Event = CameraMoved | Tick | FieldUpdated | RenderDone | RenderFailed
 
 
 # --------------------------------------------------------------------------- effects (outputs)
@@ -140,7 +141,7 @@ class ReportRenderError:
     message: str
 
 
-Effect = Union[ShowProxy, RequestRender, CancelRender, ShowImage, DropStale, ReportRenderError]
+Effect = ShowProxy | RequestRender | CancelRender | ShowImage | DropStale | ReportRenderError
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,9 @@ subscribers, then to the all-field subscribers, in subscription order. Assigning
 to the current one emits nothing (``project`` compares by identity: two Project objects are two
 documents even when their contents match). A subscriber that assigns another field does not
 re-enter: the new event is queued and delivered after the current one reached everybody, so
-every subscriber sees events in the order the values changed. A subscriber's exception
-propagates to the assigner after the remaining queued events are dropped (it is a bug).
+every subscriber sees events in the order the values changed. A subscriber's exception (a bug
+in a view) propagates to the assigner; the value stays assigned, and the rest of that event's
+subscribers and any queued events are skipped.
 
 Thread affinity: the state belongs to the thread that created it (the GUI main thread).
 Assigning from any other thread raises RuntimeError — workers post through jobs.Bridge instead,
@@ -28,16 +29,16 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable
+from typing import Any
 
 from cloudstudio.editor import i18n
-from cloudstudio.editor.commands import EditStack
+from cloudstudio.editor.commands import IDENTITY, EditStack
 from cloudstudio.editor.jobs import JobEvent, JobStatus, apply_event, without
 from cloudstudio.nerf.config import PRESET_NAMES
 
 Subscriber = Callable[["Changed"], None]
-_IDENTITY = tuple(float(i == j) for i in range(4) for j in range(4))
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class Changed:
 class CameraView:
     """The viewport camera: c2w (16 floats, row-major, OpenCV axes) and vertical FOV in degrees."""
 
-    c2w: tuple[float, ...] = _IDENTITY
+    c2w: tuple[float, ...] = IDENTITY
     fov_y_deg: float = 60.0
 
     def __post_init__(self) -> None:
@@ -63,7 +64,7 @@ class CameraView:
             raise ValueError(f"fov_y_deg must be in (0, 180), got {self.fov_y_deg}")
 
     @classmethod
-    def from_matrix(cls, c2w: Any, fov_y_deg: float = 60.0) -> "CameraView":
+    def from_matrix(cls, c2w: Any, fov_y_deg: float = 60.0) -> CameraView:
         """From a (4,4) array-like (numpy or nested lists)."""
         rows = [list(map(float, row)) for row in c2w]
         if len(rows) != 4 or any(len(r) != 4 for r in rows):
@@ -110,7 +111,9 @@ def _check_selection(value: Iterable[int]) -> frozenset[int]:
 
 
 def _check_project(value: Any) -> Any:
-    from cloudstudio.io.project import Project  # light, but only needed when a project is set
+    from cloudstudio.io.project import (
+        Project,  # light, but only needed when a project is set
+    )
     if value is not None and not isinstance(value, Project):
         raise TypeError(f"project must be a Project or None, got {type(value).__name__}")
     return value
@@ -135,10 +138,10 @@ class _Field:
     def __set_name__(self, owner: type, name: str) -> None:
         self.name = name
 
-    def __get__(self, obj: "EditorState | None", owner: type | None = None) -> Any:
+    def __get__(self, obj: EditorState | None, owner: type | None = None) -> Any:
         return self if obj is None else obj._values[self.name]
 
-    def __set__(self, obj: "EditorState", value: Any) -> None:
+    def __set__(self, obj: EditorState, value: Any) -> None:
         obj._assign(self.name, value)
 
 

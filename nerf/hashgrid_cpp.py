@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import logging
 import os
 import shutil
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,6 +34,8 @@ import torch
 
 SOURCE = Path(__file__).resolve().parent / "csrc" / "hashgrid.cpp"
 _STATE: dict[str, object] = {"error": None, "build_seconds": None}
+_LOCK = threading.Lock()  # a UI thread and a trainer worker may both ask first
+_log = logging.getLogger(__name__)
 
 
 def build_directory() -> Path:
@@ -63,9 +67,14 @@ def missing_tools() -> str | None:
     return None
 
 
-@functools.lru_cache(maxsize=1)
 def load_extension():
     """The compiled module, or None (see ``load_error()``); builds once, then loads the cache."""
+    with _LOCK:
+        return _load_once()
+
+
+@functools.lru_cache(maxsize=1)
+def _load_once():
     reason = missing_tools()
     if reason is not None:
         _STATE["error"] = reason
@@ -73,9 +82,12 @@ def load_extension():
     from torch.utils.cpp_extension import load
     folder = build_directory()
     folder.mkdir(parents=True, exist_ok=True)
+    name = f"cloudstudio_hashgrid_{_source_hash()}"
+    if not (folder / f"{name}.so").exists():
+        _log.info("building the C++ hash grid in %s (first use on this machine, ~30-60 s)", folder)
     start = time.perf_counter()
     try:
-        module = load(name=f"cloudstudio_hashgrid_{_source_hash()}", sources=[str(SOURCE)],
+        module = load(name=name, sources=[str(SOURCE)],
                       extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"],
                       build_directory=str(folder), verbose=False)
     except Exception as exc:  # compiler errors, missing headers, link errors: fall back

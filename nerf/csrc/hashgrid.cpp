@@ -10,7 +10,7 @@
 // Parallelism (OpenMP, at::get_num_threads() threads; torch ships libgomp.so.1, the same
 // soname, so one OpenMP runtime is loaded):
 //   forward and the position gradient: over points;
-//   table gradient: over levels (levels own disjoint table rows, so no atomics and a
+//   table gradient (and, fused into it, the position gradient): over levels (levels own disjoint table rows, so no atomics and a
 //   deterministic sum), interleaved (static,1) so dense and hashed levels spread over threads;
 //   when there are >= 2x more threads than levels, each level is also split over point
 //   ranges into private buffers that are then added (still deterministic).
@@ -173,13 +173,29 @@ void grad_x_impl(const scalar_t* gout, const scalar_t* x, const scalar_t* table,
   }
 }
 
+template <typename scalar_t>
+void sum_gx(const std::vector<scalar_t>& bufs, const scalar_t* x, scalar_t* gx, int64_t n_pts, int threads) {
+  if (gx == nullptr) return;
+#pragma omp parallel for schedule(static) num_threads(threads)
+  for (int64_t e = 0; e < n_pts * 3; ++e) {
+    scalar_t s = 0;
+    for (int t = 0; t < threads; ++t) s += bufs[t * n_pts * 3 + e];
+    gx[e] = inside(x[e]) ? s : scalar_t(0);
+  }
+}
+
 // Scatter one level's contributions of points [p0, p1) into dst, whose row 0 is table row base.
+// With gxbuf (n, 3) (this thread's), the position gradient of the level is added there too,
+// reusing the located cell (fused backward: one pass over the cells instead of two).
 template <typename scalar_t, int FC>
 void scatter_level(const scalar_t* gout, const scalar_t* x, scalar_t* dst, int64_t base,
-                   int64_t p0, int64_t p1, int64_t F, const Levels& lv, int64_t l) {
+                   int64_t p0, int64_t p1, int64_t F, const Levels& lv, int64_t l,
+                   const scalar_t* table, scalar_t* gxbuf) {
   const int64_t L = lv.num();
+  const scalar_t res = static_cast<scalar_t>(lv.res[l]);
   for_cells<scalar_t, true>(x, lv, l, p0, p1, dst - base * F, F, [&](int64_t i, const Cell<scalar_t>& c) {
     const scalar_t* g = gout + (i * L + l) * F;
+    if (gxbuf != nullptr) point_grad<scalar_t, FC>(c, table, g, F, res, gxbuf + 3 * i);
     for (int k = 0; k < 8; ++k) {
       scalar_t* t = dst + (c.row[k] - base) * F;
       for (int64_t f = 0; f < (FC > 0 ? FC : F); ++f) t[f] += c.w[k] * g[f];
@@ -189,15 +205,21 @@ void scatter_level(const scalar_t* gout, const scalar_t* x, scalar_t* dst, int64
 
 template <typename scalar_t, int FC>
 void grad_table_impl(const scalar_t* gout, const scalar_t* x, scalar_t* gt, int64_t n_pts,
-                     int64_t F_rt, const Levels& lv, const std::vector<int64_t>& sizes) {
+                     int64_t F_rt, const Levels& lv, const std::vector<int64_t>& sizes,
+                     const scalar_t* table, scalar_t* gx) {
   const int64_t F = FC > 0 ? FC : F_rt;
   const int64_t L = lv.num();
   const int threads = at::get_num_threads();
   const int64_t parts = std::max<int64_t>(1, std::min<int64_t>(threads / L, n_pts / 4096));
+  // gx != nullptr: per-thread (n, 3) partial position gradients, added in thread order below
+  std::vector<scalar_t> gxbufs(gx != nullptr ? static_cast<size_t>(threads * n_pts * 3) : 0, scalar_t(0));
+  auto buf = [&]() { return gx != nullptr ? gxbufs.data() + omp_get_thread_num() * n_pts * 3 : nullptr; };
   if (parts == 1) {
 #pragma omp parallel for schedule(static, 1) num_threads(threads)
     for (int64_t l = 0; l < L; ++l)
-      scatter_level<scalar_t, FC>(gout, x, gt + lv.offsets[l] * F, lv.offsets[l], 0, n_pts, F, lv, l);
+      scatter_level<scalar_t, FC>(gout, x, gt + lv.offsets[l] * F, lv.offsets[l], 0, n_pts, F, lv, l,
+                                  table, buf());
+    sum_gx(gxbufs, x, gx, n_pts, threads);
     return;
   }
   // Part 0 of each level writes the output, parts 1.. write private slices, added afterwards.
@@ -211,8 +233,9 @@ void grad_table_impl(const scalar_t* gout, const scalar_t* x, scalar_t* gt, int6
     const int64_t l = task % L, p = task / L;
     const int64_t p0 = n_pts * p / parts, p1 = n_pts * (p + 1) / parts;
     scalar_t* dst = p == 0 ? gt + lv.offsets[l] * F : scratch.data() + scratch_off[l * parts + p];
-    scatter_level<scalar_t, FC>(gout, x, dst, lv.offsets[l], p0, p1, F, lv, l);
+    scatter_level<scalar_t, FC>(gout, x, dst, lv.offsets[l], p0, p1, F, lv, l, table, buf());
   }
+  sum_gx(gxbufs, x, gx, n_pts, threads);
   for (int64_t l = 0; l < L; ++l) {
     scalar_t* dst = gt + lv.offsets[l] * F;
     const int64_t m = sizes[l] * F;
@@ -282,9 +305,11 @@ std::vector<torch::Tensor> backward(torch::Tensor grad_out, torch::Tensor x, tor
   if (n == 0) return {gx, gt};
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hashgrid_backward", [&] {
     const scalar_t* g = grad_out.data_ptr<scalar_t>();
-    if (need_table)
-      HG_DISPATCH_F(F, grad_table_impl, g, x.data_ptr<scalar_t>(), gt.data_ptr<scalar_t>(), n, F, lv, sizes);
-    if (need_x)
+    scalar_t* gxp = need_x ? gx.data_ptr<scalar_t>() : nullptr;
+    if (need_table)  // fused: the position gradient comes from the same pass
+      HG_DISPATCH_F(F, grad_table_impl, g, x.data_ptr<scalar_t>(), gt.data_ptr<scalar_t>(), n, F, lv, sizes,
+                    table.data_ptr<scalar_t>(), gxp);
+    else if (need_x)
       HG_DISPATCH_F(F, grad_x_impl, g, x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(),
                     gx.data_ptr<scalar_t>(), n, F, lv);
   });

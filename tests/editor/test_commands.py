@@ -10,8 +10,16 @@ import pytest
 
 from cloudstudio.editor import i18n
 from cloudstudio.editor.commands import (
-    IDENTITY, AddObject, DeleteObject, EditStack, MoveObject, SceneEdits, load_edits,
-    record_from_json, store_edits)
+    IDENTITY,
+    AddObject,
+    DeleteObject,
+    EditStack,
+    MoveObject,
+    SceneEdits,
+    load_edits,
+    record_from_json,
+    store_edits,
+)
 from cloudstudio.io.errors import ProjectError
 from cloudstudio.io.project import Project
 

@@ -7,8 +7,19 @@ import threading
 import pytest
 
 from cloudstudio.editor.jobs import (
-    JobCancelled, JobContext, JobError, JobFailed, JobFinished, JobPaused, JobProgress, JobRunner,
-    JobStarted, Progress, QueueBridge, error_from_exception)
+    JobCancelled,
+    JobContext,
+    JobError,
+    JobFailed,
+    JobFinished,
+    JobPaused,
+    JobProgress,
+    JobRunner,
+    JobStarted,
+    Progress,
+    QueueBridge,
+    error_from_exception,
+)
 from cloudstudio.editor.state import EditorState
 from cloudstudio.io.errors import InputError
 
@@ -132,7 +143,7 @@ def test_user_error_keeps_what_and_fix() -> None:
         ctx.progress(1, 2)
         raise InputError("The video 'a.mp4' cannot be decoded.", "Convert it to MP4 (H.264).")
 
-    events, h = run(job)
+    events, _ = run(job)
     failed = events[-1]
     assert isinstance(failed, JobFailed) and not failed.error.internal
     assert (failed.error.what, failed.error.fix) == ("The video 'a.mp4' cannot be decoded.",

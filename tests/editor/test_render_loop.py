@@ -3,13 +3,29 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from cloudstudio.editor.render_loop import (
-    EVENT_TYPES, TABLE, CameraMoved, CancelRender, DropStale, FieldUpdated, Phase, RenderDone,
-    RenderFailed, RenderLoop, RenderLoopConfig, ReportRenderError, RequestRender, ShowImage,
-    ShowProxy, Tick, always, step)
+    EVENT_TYPES,
+    TABLE,
+    CameraMoved,
+    CancelRender,
+    DropStale,
+    FieldUpdated,
+    Phase,
+    RenderDone,
+    RenderFailed,
+    RenderLoop,
+    RenderLoopConfig,
+    ReportRenderError,
+    RequestRender,
+    ShowImage,
+    ShowProxy,
+    Tick,
+    always,
+    step,
+)
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 CFG = RenderLoopConfig(rest_ms=100, ladder=(8, 4, 2, 1))
 
@@ -163,9 +179,9 @@ def test_invariants_under_any_event_sequence(events: list[object]) -> None:
             elif isinstance(e, ShowImage):
                 assert e.generation == gen_before == loop.generation
         if isinstance(event, RenderDone | RenderFailed) and any(
-                isinstance(e, ShowImage | ReportRenderError) for e in effects):
-            if not any(isinstance(e, RequestRender) for e in effects):
-                pending = None
+                isinstance(e, ShowImage | ReportRenderError) for e in effects) and not any(
+                isinstance(e, RequestRender) for e in effects):
+            pending = None
         if isinstance(event, CameraMoved):
             assert pending is None and loop.phase is Phase.PROXY
         assert (loop.phase is Phase.RENDERING) == (pending is not None)

@@ -64,6 +64,9 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(data, tmp_path) -> N
     train, held = data
     a = Trainer(tiny_config(max_steps=6), train, held)
     a.run()
+    pa = _params(a)
+    extra_a = a.model.get_extra_state()
+    lrs_a = [o.param_groups[0]["lr"] for o, _s in a.optimizers.values()]
     loss_a = a.step().loss  # the 7th step
 
     b = Trainer(tiny_config(max_steps=3), train, held, tmp_path / "model")
@@ -74,14 +77,13 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(data, tmp_path) -> N
     c = Trainer(tiny_config(max_steps=6), train, held, tmp_path / "model")
     assert c.resume() and c.step_count == 3
     c.run()
-    pa, pc = _params(a), _params(c)
+    pc = _params(c)
     for k in pa:
         if k != "_extra_state":
             assert torch.equal(pa[k], pc[k]), k
-    assert a.model.get_extra_state() == c.model.get_extra_state()
-    assert c.step().loss == loss_a
-    assert [o.param_groups[0]["lr"] for o, _s in a.optimizers.values()] == \
-           [o.param_groups[0]["lr"] for o, _s in c.optimizers.values()]
+    assert extra_a == c.model.get_extra_state()
+    assert lrs_a == [o.param_groups[0]["lr"] for o, _s in c.optimizers.values()]
+    assert c.step().loss == loss_a  # bit for bit: same batch, same jitter, same optimiser state
 
 
 def _inject_nan(t: Trainer, calls: set[int]) -> list[int]:
