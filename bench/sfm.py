@@ -13,7 +13,9 @@ recovered cameras with a reference after a similarity alignment of camera centre
   the median step, each segment aligned on its own); `rot_err_deg_whole` / `center_err_rel_whole`
   give the single-alignment figures too;
 - room_video: no reference; reports what registers, or the message a user would see.
-Rotation error: angle of R_gt^T (R_align R_est), median over frames, in degrees. Centre error:
+`seconds` is wall time video/photos -> cameras; `cpu_seconds` the CPU time it used and
+`load_average_1min` what else the machine was doing (a shared machine: compare wall times only
+between runs at a similar load). Rotation error: angle of R_gt^T (R_align R_est), median over frames, in degrees. Centre error:
 |aligned centre - gt centre| / extent, extent = diagonal of the reference centres' bounding box.
 JSON keys (read by scripted checks): scene, registered, total, rot_err_deg_median,
 center_err_rel_median, seconds, stages.
@@ -62,12 +64,24 @@ def read_strecha_camera(path: Path) -> np.ndarray:
     return c2w
 
 
+def _cpu_seconds() -> float:
+    import resource
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _load_average() -> float:
+    import os
+    return round(os.getloadavg()[0], 2)
+
+
 def _ingest(source: Path, out: Path, **kw):
     from cloudstudio.io.ingest import ingest
     from cloudstudio.io.project import Project
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_seconds()
     summary = ingest(source, out, overwrite=True, **kw)
     seconds = time.perf_counter() - t0
+    summary.cpu_seconds = round(_cpu_seconds() - c0, 2)
     project = Project.open(out)
     frames = project.doc["stages"]["capture"]["frames"]
     from cloudstudio.io.scenefile import load_scene
@@ -185,6 +199,7 @@ def run_scene(name: str, data: Path, work: Path) -> dict:
         return record
     record.update(registered=summary.frames_registered, total=summary.frames_kept,
                   seconds=round(seconds, 2), stages=summary.seconds,
+                  cpu_seconds=summary.cpu_seconds, load_average_1min=_load_average(),
                   frames_decoded=summary.frames_decoded,
                   reprojection_error_px=round(summary.reprojection_error_px, 4))
     if ref is not None:

@@ -21,7 +21,11 @@ import json
 from pathlib import Path
 from typing import Any
 
-from cloudstudio.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from cloudstudio.io.atomic import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+)
 from cloudstudio.io.errors import ProjectError
 
 FORMAT = 1

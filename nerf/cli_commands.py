@@ -113,7 +113,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     import signal
 
     from cloudstudio.nerf.evaluate import evaluate_views
-    from cloudstudio.nerf.trainer import StopReason, TrainControl
+    from cloudstudio.nerf.trainer import StopReason, TrainControl, TrainingDiverged
 
     project = Path(args.project)
     model_dir = project / "model"
@@ -132,16 +132,29 @@ def cmd_train(args: argparse.Namespace) -> int:
         print("\nStopping after this step and saving (Ctrl-C again to abort)...", file=sys.stderr)
         control.cancel()
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    import threading
+    main_thread = threading.current_thread() is threading.main_thread()  # signals only work there
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
     bar = _ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet)
     try:
         summary = trainer.run(bar)
+    except TrainingDiverged as exc:
+        print(f"\nTraining failed: {exc}. The last good model is still in {model_dir}; try --fresh "
+              "with another --seed, or report the project.", file=sys.stderr)
+        return 1
     finally:
         bar.bar.close()
-        signal.signal(signal.SIGINT, previous)
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     psnr = "n/a" if summary.eval_psnr is None else f"{summary.eval_psnr:.2f} dB"
     print(f"Stopped ({summary.reason.value}) at step {summary.steps} after {summary.seconds / 60:.1f} min "
           f"of training; held-out PSNR {psnr}. Model: {model_dir}")
+    timed = trainer.step_seconds[4:]  # the first steps include one-off allocation and warm-up
+    if timed:
+        import statistics
+        per_step = statistics.median(timed)
+        print(f"Speed: median {per_step:.3f} s/step over steps 5-{len(trainer.step_seconds)} of this session "
+              f"({cfg.model.train_num_rays_per_batch / per_step:.0f} rays/s, device {trainer.device})")
     if args.final_eval and trainer.eval_data is not None:
         scores = evaluate_views(trainer.model, trainer.eval_data)
         print(f"Held-out views: PSNR {scores.mean_psnr:.2f} dB, SSIM {scores.mean_ssim:.4f}")

@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from cloudstudio.io.cameras import Intrinsics, undistort_image
 from cloudstudio.io.errors import InputError
 
@@ -41,7 +40,7 @@ class RayBatch:
     camera_indices: torch.Tensor
     rgb: torch.Tensor
 
-    def to(self, device) -> "RayBatch":
+    def to(self, device) -> RayBatch:
         return RayBatch(self.origins.to(device), self.directions.to(device), self.camera_indices.to(device),
                         self.rgb.to(device))
 

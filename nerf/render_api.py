@@ -20,13 +20,12 @@ from __future__ import annotations
 
 import copy
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
-
 from cloudstudio.io.cameras import Intrinsics
 from cloudstudio.nerf import checkpoint as ckpt
 from cloudstudio.nerf.data import camera_rays
@@ -60,7 +59,7 @@ class TrainedModel:
         return next(self.model.parameters()).device
 
     @classmethod
-    def load(cls, model_dir: Path | str, device: str = "auto") -> "TrainedModel":
+    def load(cls, model_dir: Path | str, device: str = "auto") -> TrainedModel:
         """The latest checkpoint of model_dir (PROJECT/model)."""
         from cloudstudio.nerf.trainer import TrainConfig, resolve_device
         dev = resolve_device(device)
@@ -71,7 +70,7 @@ class TrainedModel:
         return cls(model.to(dev).eval(), np.asarray(state["to_model"], np.float64), int(state["step"]))
 
     @classmethod
-    def from_trainer(cls, trainer) -> "TrainedModel":
+    def from_trainer(cls, trainer) -> TrainedModel:
         """A snapshot of a trainer's current model (safe to render on another thread)."""
         model = copy.deepcopy(trainer.model).eval()
         return cls(model, trainer.train_data.to_model.copy(), trainer.step_count)

@@ -33,14 +33,14 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 import torch
-
 from cloudstudio.nerf import checkpoint as ckpt
 from cloudstudio.nerf.config import NerfactoConfig, config_from_dict, preset
 from cloudstudio.nerf.data import RayBatch, RayDataset
@@ -67,14 +67,14 @@ class TrainConfig:
     max_rollbacks: int = 5
 
     @classmethod
-    def for_preset(cls, name: str, **overrides) -> "TrainConfig":
+    def for_preset(cls, name: str, **overrides) -> TrainConfig:
         return cls(preset=name, model=preset(name), **overrides)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str, source: str = "train config") -> "TrainConfig":
+    def from_json(cls, text: str, source: str = "train config") -> TrainConfig:
         return config_from_dict(cls, json.loads(text), source)
 
     @property
@@ -189,16 +189,17 @@ class Trainer:
         self.best_psnr, self.evals_since_best, self.last_eval_psnr = -math.inf, 0, None
         self.nonfinite_in_a_row, self.rollbacks = 0, 0
         self.history: list[list[float]] = []
-        self._callbacks: dict[CallbackPoint, list[Callable[["Trainer", int], None]]] = {p: [] for p in CallbackPoint}
+        self._callbacks: dict[CallbackPoint, list[Callable[[Trainer, int], None]]] = {p: [] for p in CallbackPoint}
         self.add_callback(CallbackPoint.BEFORE_STEP, lambda t, step: t.model.before_step(step))
         self.add_callback(CallbackPoint.AFTER_STEP, lambda t, step: t.model.after_step(step))
         self._eval_batch = self._fixed_eval_rays()
         self._recent = deque(maxlen=20)  # seconds of recent steps, for the ETA
+        self.step_seconds: list[float] = []  # every completed step of this session (for timing reports)
         self._snapshot = self.state_dict() if self.model_dir is None else None
         self._last_save_time = time.monotonic()
 
     # ------------------------------------------------------------------ callbacks, state
-    def add_callback(self, point: CallbackPoint, fn: Callable[["Trainer", int], None]) -> None:
+    def add_callback(self, point: CallbackPoint, fn: Callable[[Trainer, int], None]) -> None:
         self._callbacks[point].append(fn)
 
     def _fire(self, point: CallbackPoint, step: int) -> None:
@@ -306,6 +307,7 @@ class Trainer:
         dt = time.perf_counter() - t0
         self.train_seconds += dt
         self._recent.append(dt)
+        self.step_seconds.append(dt)
         return StepResult(self.step_count, float(loss.detach()), psnr_from_mse(float(terms.rgb.detach())))
 
     def evaluate(self) -> float:
@@ -345,11 +347,22 @@ class Trainer:
             return StopReason.TIME_BUDGET
         return None
 
+    def _after_good_step(self) -> StopReason | None:
+        """Periodic evaluation (plateau check) and checkpoints."""
+        m, reason = self.cfg.model, None
+        if m.steps_per_eval_batch > 0 and self.step_count % m.steps_per_eval_batch == 0 \
+                and self._eval_and_check_plateau():
+            reason = StopReason.PLATEAU
+        due = time.monotonic() - self._last_save_time > self.cfg.save_every_minutes * 60
+        if (m.steps_per_save > 0 and self.step_count % m.steps_per_save == 0) or due:
+            self.save()
+        return reason
+
     def run(self, on_progress: Callable[[Progress], None] | None = None) -> TrainSummary:
-        """Train until max steps, the time budget, a plateau or cancel; checkpoint at the end."""
+        """Train until max steps, the time budget, a plateau or cancel; evaluate (when evaluation
+        is on) and checkpoint at the end."""
         if self.model_dir is not None and not ckpt.has_checkpoint(self.model_dir):
             self.save()  # there is always a last good checkpoint to roll back to
-        m = self.cfg.model
         reason = self._stop_reason()
         while reason is None:
             self.control.wait_while_paused()
@@ -358,15 +371,12 @@ class Trainer:
                 break
             result = self.step()
             if not result.skipped:
-                if m.steps_per_eval_batch > 0 and self.step_count % m.steps_per_eval_batch == 0:
-                    if self._eval_and_check_plateau():
-                        reason = StopReason.PLATEAU
-                due = time.monotonic() - self._last_save_time > self.cfg.save_every_minutes * 60
-                if (m.steps_per_save > 0 and self.step_count % m.steps_per_save == 0) or due:
-                    self.save()
+                reason = self._after_good_step()
             if on_progress is not None:
                 on_progress(self.progress(result))
             reason = reason or self._stop_reason()
+        if self.cfg.model.steps_per_eval_batch > 0 and (not self.history or self.history[-1][0] != self.step_count):
+            self._eval_and_check_plateau()
         self.save()
         return TrainSummary(reason, self.step_count, self.train_seconds, self.last_eval_psnr,
                             [list(h) for h in self.history])

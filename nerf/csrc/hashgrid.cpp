@@ -78,12 +78,14 @@ constexpr int64_t CHUNK = 512;  // points per task: one level's cells stay in a 
 
 template <typename scalar_t, bool WRITE, typename Body>
 inline void for_cells(const scalar_t* x, const Levels& lv, int64_t l, int64_t p0, int64_t p1,
-                      const scalar_t* mem, int64_t F, Body body) {
+                      const scalar_t* mem, int64_t F, Body body, const scalar_t* also = nullptr) {
   Cell<scalar_t> ring[PF];
   auto fetch = [&](int64_t i) {
     Cell<scalar_t>& c = ring[i % PF];
     locate(x + 3 * i, lv, l, c);
     for (int k = 0; k < 8; ++k) __builtin_prefetch(mem + c.row[k] * F, WRITE ? 1 : 0, 3);
+    if (also != nullptr)  // the fused backward also reads the table rows
+      for (int k = 0; k < 8; ++k) __builtin_prefetch(also + c.row[k] * F, 0, 3);
   };
   for (int64_t i = p0; i < std::min(p1, p0 + PF); ++i) fetch(i);
   for (int64_t i = p0; i < p1; ++i) {
@@ -200,7 +202,7 @@ void scatter_level(const scalar_t* gout, const scalar_t* x, scalar_t* dst, int64
       scalar_t* t = dst + (c.row[k] - base) * F;
       for (int64_t f = 0; f < (FC > 0 ? FC : F); ++f) t[f] += c.w[k] * g[f];
     }
-  });
+  }, gxbuf != nullptr ? table : nullptr);
 }
 
 template <typename scalar_t, int FC>
@@ -306,12 +308,12 @@ std::vector<torch::Tensor> backward(torch::Tensor grad_out, torch::Tensor x, tor
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hashgrid_backward", [&] {
     const scalar_t* g = grad_out.data_ptr<scalar_t>();
     scalar_t* gxp = need_x ? gx.data_ptr<scalar_t>() : nullptr;
-    if (need_table)  // fused: the position gradient comes from the same pass
+    if (need_table) {  // fused: the position gradient comes from the same pass
       HG_DISPATCH_F(F, grad_table_impl, g, x.data_ptr<scalar_t>(), gt.data_ptr<scalar_t>(), n, F, lv, sizes,
                     table.data_ptr<scalar_t>(), gxp);
-    else if (need_x)
-      HG_DISPATCH_F(F, grad_x_impl, g, x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(),
-                    gx.data_ptr<scalar_t>(), n, F, lv);
+    } else if (need_x) {
+      HG_DISPATCH_F(F, grad_x_impl, g, x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(), gxp, n, F, lv);
+    }
   });
   return {gx, gt};
 }

@@ -7,12 +7,16 @@ import os
 import numpy as np
 import pytest
 import torch
-from PIL import Image
-
 from cloudstudio.io.cameras import Intrinsics, pixel_rays, project, undistort_image
 from cloudstudio.io.dataset import SceneData, load_transforms_json
 from cloudstudio.io.errors import InputError
-from cloudstudio.nerf.data import RayDataset, camera_rays, load_project_scene, model_similarity
+from cloudstudio.nerf.data import (
+    RayDataset,
+    camera_rays,
+    load_project_scene,
+    model_similarity,
+)
+from PIL import Image
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +86,7 @@ def test_distorted_images_are_undistorted_at_load(tmp_path) -> None:
     expected, ideal = undistort_image(img, intr)
     assert not data.intrinsics[0].has_distortion and data.intrinsics[0] == ideal
     np.testing.assert_allclose(data.image(0), expected / 255.0, atol=1e-7)
-    o, d = camera_rays(ideal, np.eye(4))
+    _o, d = camera_rays(ideal, np.eye(4))
     # pixel (0,0) centre: ((0.5 - 20) / 35, (0.5 - 15) / 35, 1) normalised
     ref = np.array([-19.5 / 35, -14.5 / 35, 1.0])
     np.testing.assert_allclose(d[0].numpy(), ref / np.linalg.norm(ref), atol=1e-6)

@@ -6,9 +6,14 @@ import math
 
 import numpy as np
 import pytest
+from cloudstudio.nerf.evaluate import (
+    gaussian_window,
+    psnr,
+    psnr_from_mse,
+    ssim,
+    ssim_map,
+)
 from scipy import ndimage
-
-from cloudstudio.nerf.evaluate import gaussian_window, psnr, psnr_from_mse, ssim, ssim_map
 
 
 def test_psnr_known_answers() -> None:
@@ -46,7 +51,7 @@ def _ssim_scipy(x: np.ndarray, y: np.ndarray) -> float:
     c1, c2 = 1e-4, 9e-4
     vals = []
     for c in range(x.shape[2]):
-        f = lambda z: ndimage.gaussian_filter(z, 1.5, truncate=3.5, mode="reflect")  # noqa: E731
+        f = lambda z: ndimage.gaussian_filter(z, 1.5, truncate=3.5, mode="reflect")
         a, b = x[..., c], y[..., c]
         mx, my = f(a), f(b)
         vx, vy, cxy = f(a * a) - mx * mx, f(b * b) - my * my, f(a * b) - mx * my

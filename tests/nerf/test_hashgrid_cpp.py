@@ -185,3 +185,20 @@ def test_unsupported_inputs_stay_on_torch_or_raise(ext) -> None:
         enc(x)
     with pytest.raises(ValueError, match="backend"):
         HashGridEncoding(2, 2, 8, 2, 4, backend="cuda")
+
+
+@pytest.mark.parametrize("wants", ["x", "table"])
+def test_gradient_to_one_input_only(ext, wants) -> None:
+    # x only (a frozen grid: the point-parallel pass) or table only (no pose refinement)
+    enc = _grid(torch.float64, **GRIDS[1])
+    x = _points(200, torch.float64, enc)
+    grads = []
+    for fn in (_cpp, lambda e, p: e.forward_torch(p)):
+        xr = x.clone().requires_grad_(wants == "x")
+        enc.table.requires_grad_(wants == "table")
+        out = fn(enc, xr)
+        up = torch.linspace(-1, 1, out.numel(), dtype=torch.float64).view(out.shape)
+        grads.append(torch.autograd.grad((out * up).sum(), xr if wants == "x" else enc.table)[0])
+    enc.table.requires_grad_(True)
+    _close(grads[0], grads[1], torch.float64, scale=32)
+    assert grads[0].abs().max() > 0.1  # init 1.0: a real gradient, not zeros on both sides

@@ -11,14 +11,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from PIL import Image
-
 from cloudstudio.io.dataset import load_transforms_json
 from cloudstudio.nerf.cli_commands import add_parsers
 from cloudstudio.nerf.data import RayDataset, model_similarity
 from cloudstudio.nerf.model import render_in_chunks
-from cloudstudio.nerf.render_api import TrainedModel, progressive_render, progressive_sizes, render_view
+from cloudstudio.nerf.render_api import (
+    TrainedModel,
+    progressive_render,
+    progressive_sizes,
+    render_view,
+)
 from cloudstudio.nerf.trainer import Trainer
+from PIL import Image
 
 _spec = importlib.util.spec_from_file_location("_tt", Path(__file__).with_name("test_trainer.py"))
 _tt = importlib.util.module_from_spec(_spec)
@@ -122,6 +126,25 @@ def test_cli_render_writes_the_rendered_pixels(trained, tmp_path) -> None:
     png = tmp_path / "d.png"
     assert _cli(["render", str(root), "--view", "3", "-o", str(png), "--what", "depth", "--scale", "0.5"]) == 0
     np.testing.assert_array_equal(np.asarray(Image.open(png)), np.clip(np.round(ref.depth * 1000), 0, 65535))
+
+
+def test_cli_render_pose_file_equals_the_view_it_copies(trained, tmp_path) -> None:
+    import json
+
+    from cloudstudio.io.errors import InputError
+    root, scene, _t = trained
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps({"c2w": scene.c2w[5].tolist(), "intrinsics": scene.intrinsics[5].scaled(0.25).to_dict()}))
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    assert _cli(["render", str(root), "--pose", str(pose), "-o", str(a), "--what", "accumulation"]) == 0
+    assert _cli(["render", str(root), "--view", "5", "--scale", "0.25", "-o", str(b), "--what", "accumulation"]) == 0
+    assert np.asarray(Image.open(a)).shape == (12, 16)
+    np.testing.assert_array_equal(np.asarray(Image.open(a)), np.asarray(Image.open(b)))
+    pose.write_text('{"c2w": [1, 2]}')
+    with pytest.raises(InputError, match="pose file"):
+        _cli(["render", str(root), "--pose", str(pose), "-o", str(a)])
+    with pytest.raises(InputError, match="--view 99"):
+        _cli(["render", str(root), "--view", "99", "-o", str(a)])
 
 
 def test_cli_train_resumes_and_refuses_another_preset(trained, tmp_path) -> None:

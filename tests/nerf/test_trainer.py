@@ -5,18 +5,24 @@ from __future__ import annotations
 import math
 import os
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
 from cloudstudio.io.dataset import load_transforms_json
 from cloudstudio.io.errors import InputError
 from cloudstudio.nerf import checkpoint as ckpt
 from cloudstudio.nerf.config import HashGridConfig, ProposalNetConfig
 from cloudstudio.nerf.data import RayDataset, model_similarity
 from cloudstudio.nerf.model import LossTerms
-from cloudstudio.nerf.trainer import (CallbackPoint, StopReason, TrainConfig, Trainer, TrainingDiverged)
+from cloudstudio.nerf.trainer import (
+    CallbackPoint,
+    StopReason,
+    TrainConfig,
+    Trainer,
+    TrainingDiverged,
+)
 
 
 def tiny_config(**overrides) -> TrainConfig:
@@ -37,11 +43,15 @@ def tiny_config(**overrides) -> TrainConfig:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> tuple[RayDataset, RayDataset]:
+def transforms(tmp_path_factory) -> Path:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from cloudstudio.io.synthetic import write_scene
-    files = write_scene(tmp_path_factory.mktemp("s") / "room", "bench-room", n_views=12, width=64, height=48)
-    scene = load_transforms_json(files.transforms)
+    return write_scene(tmp_path_factory.mktemp("s") / "room", "bench-room", n_views=12, width=64, height=48).transforms
+
+
+@pytest.fixture(scope="module")
+def data(transforms) -> tuple[RayDataset, RayDataset]:
+    scene = load_transforms_json(transforms)
     T = model_similarity(scene)
     return RayDataset(scene, scene.train_indices, T), RayDataset(scene, scene.test_indices, T)
 
@@ -57,7 +67,7 @@ def test_psnr_on_train_rays_rises(data) -> None:
     summary = t.run()
     after = t.evaluate()
     assert summary.reason is StopReason.MAX_STEPS and summary.steps == 40
-    assert after > before + 3.0, (before, after)  # measured: ~11 dB -> ~18 dB
+    assert after > before + 4.0, (before, after)  # measured: 14.4 dB -> 22.2 dB
 
 
 def test_resume_continues_exactly_like_an_uninterrupted_run(data, tmp_path) -> None:
@@ -184,3 +194,47 @@ def test_config_json_round_trip_and_unknown_keys() -> None:
     assert TrainConfig.from_json(cfg.to_json()) == cfg
     with pytest.raises(InputError, match="unknown key"):
         TrainConfig.from_json('{"preset": "nerfacto", "epochs": 3}')
+
+
+_KILLED_WORKER = """
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("tt", sys.argv[1]); tt = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(tt)
+from cloudstudio.io.dataset import load_transforms_json
+from cloudstudio.nerf.data import RayDataset, model_similarity
+from cloudstudio.nerf.trainer import Trainer
+scene = load_transforms_json(sys.argv[2])
+cfg = tt.tiny_config(max_steps=10**6)
+cfg.model.steps_per_save = 2
+Trainer(cfg, RayDataset(scene, scene.train_indices, model_similarity(scene)), None, sys.argv[3]).run()
+"""
+
+
+@pytest.mark.slow  # a subprocess importing torch: ~6 s alone, much more on a busy machine
+def test_a_killed_run_resumes_from_its_last_checkpoint(data, transforms, tmp_path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    train, _ = data
+    model_dir = tmp_path / "model"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WORKER, __file__, str(transforms), str(model_dir)])
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            summary = ckpt.read_summary(model_dir) if ckpt.has_checkpoint(model_dir) else None
+            if summary is not None and summary["step"] >= 6:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the worker exited on its own"
+        proc.send_signal(signal.SIGKILL)  # no chance to save anything more
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    t = Trainer(tiny_config(max_steps=10**6), train, None, model_dir)
+    assert t.resume()
+    assert t.step_count >= 6 and t.step_count % 2 == 0  # a periodic checkpoint, intact
+    before = t.step_count
+    assert not t.step().skipped and t.step_count == before + 1

@@ -1,0 +1,202 @@
+"""Depth sources and TSDF fusion into a coloured surface point cloud with normals.
+
+Conventions (cloudstudio.io.cameras): c2w (4, 4) float64 camera-to-world with OpenCV camera axes
+(+x right, +y down, +z forward); depth (H, W) float32 z-depth in world units (metres for the
+synthetic rooms) along camera +z, 0 = no hit; rgb (H, W, 3) uint8.
+
+A :class:`DepthSource` is anything whose ``views()`` yields ``(rgb, depth, intrinsics, c2w)``.
+:class:`SyntheticDepthSource` reads a synthetic room's ground-truth depth; the radiance field
+will add a second source (rendered expected ray termination) without this module changing.
+
+Fusion uses Open3D's ScalableTSDFVolume (sparse voxel blocks, so a whole room costs only its
+surface). The voxel size follows the scene extent (``voxel_for_extent``) so a bigger room does not
+blow up memory and a table top still gets several voxels.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Protocol, Sequence
+
+import numpy as np
+
+from cloudstudio.io.cameras import Intrinsics
+
+View = tuple[np.ndarray, np.ndarray, Intrinsics, np.ndarray]
+
+
+class DepthSource(Protocol):
+    """Posed RGB-D views in world coordinates."""
+
+    def views(self) -> Iterator[View]:
+        """Yield (rgb (H,W,3) uint8, depth (H,W) float32, Intrinsics, c2w (4,4) float64)."""
+        ...
+
+
+class SyntheticDepthSource:
+    """Ground-truth depth of a synthetic scene folder (io.synthetic.write_scene).
+
+    ``split``: "train", "test" or "all" views; ``indices`` overrides it; ``max_views`` keeps
+    that many, evenly spaced (the speed-vs-error knob).
+    """
+
+    def __init__(self, scene_dir: Path | str, split: str = "train",
+                 indices: Sequence[int] | None = None, max_views: int | None = None) -> None:
+        from cloudstudio.io.errors import InputError
+
+        self.root = Path(scene_dir)
+        gt_path = self.root / "gt.json"
+        if not gt_path.is_file():
+            raise InputError(f"'{gt_path}' does not exist.",
+                             "Pass a folder written by `cloudstudio synth` (it holds gt.json).")
+        self.gt = json.loads(gt_path.read_text())
+        self.intrinsics = Intrinsics.from_dict(self.gt["intrinsics"])
+        self.c2w = np.asarray(self.gt["c2w"], float).reshape(-1, 4, 4)
+        if indices is None:
+            indices = {"train": self.gt["train_indices"], "test": self.gt["test_indices"],
+                       "all": list(range(len(self.c2w)))}[split]
+        indices = list(indices)
+        if max_views is not None and 0 < max_views < len(indices):
+            keep = np.linspace(0, len(indices) - 1, max_views).round().astype(int)
+            indices = [indices[k] for k in keep]
+        self.indices = indices
+
+    def views(self) -> Iterator[View]:
+        import cv2
+
+        for i in self.indices:
+            bgr = cv2.imread(str(self.root / "images" / f"{i:05d}.png"), cv2.IMREAD_COLOR)
+            depth = np.load(self.root / "depth" / f"{i:05d}.npy").astype(np.float32)
+            yield np.ascontiguousarray(bgr[..., ::-1]), depth, self.intrinsics, self.c2w[i]
+
+    def ground_truth(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(semantic (H,W) uint8, instance (H,W) uint16) of frame ``i``."""
+        import cv2
+
+        sem = cv2.imread(str(self.root / "semantic" / f"{i:05d}.png"), cv2.IMREAD_UNCHANGED)
+        inst = cv2.imread(str(self.root / "instance" / f"{i:05d}.png"), cv2.IMREAD_UNCHANGED)
+        return sem.astype(np.uint8), inst.astype(np.uint16)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """voxel: TSDF voxel size in world units, or None = ``voxel_for_extent``; trunc_voxels: SDF
+    truncation in voxels; depth_max: ignore depth beyond this (world units)."""
+
+    voxel: float | None = None
+    voxel_fraction: float = 1 / 200  # of the scene's largest extent: 5 m room -> 2.5 cm
+    trunc_voxels: float = 4.0
+    depth_max: float = 20.0
+    threads: int = 1  # OpenMP threads for Open3D (see openmp_threads)
+
+
+@dataclass
+class SurfaceCloud:
+    """points (N,3) float64 world; colors (N,3) float64 in [0,1]; normals (N,3) unit; voxel (m)."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray
+    voxel: float
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def voxel_for_extent(extent: float, fraction: float = 1 / 200, lo: float = 0.01, hi: float = 0.08) -> float:
+    """Voxel size for a scene whose largest bounding-box side is ``extent``, clamped to [lo, hi]."""
+    return float(np.clip(extent * fraction, lo, hi))
+
+
+def _scene_extent(views: list[View], stride: int = 8) -> float:
+    """Largest side of the bounding box of sparsely back-projected depth (robust percentiles)."""
+    pts = [backproject(d, intr, c2w, stride) for _, d, intr, c2w in views]
+    pts = np.concatenate([p for p in pts if len(p)] or [np.zeros((1, 3))])
+    lo, hi = np.percentile(pts, [1, 99], axis=0)
+    return float(np.max(hi - lo))
+
+
+def backproject(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, stride: int = 1) -> np.ndarray:
+    """World points (M,3) of the pixel centres with depth > 0 on a ``stride`` grid (row-major)."""
+    v, u = np.mgrid[stride // 2:depth.shape[0]:stride, stride // 2:depth.shape[1]:stride]
+    z = depth[v, u].astype(np.float64)
+    hit = z > 0
+    cam = np.stack([(u + 0.5 - intr.cx) / intr.fx * z, (v + 0.5 - intr.cy) / intr.fy * z, z], -1)[hit]
+    return cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
+
+
+@contextlib.contextmanager
+def openmp_threads(n: int = 1):
+    """Limit OpenMP (libgomp, which Open3D uses) to ``n`` threads on the calling thread.
+
+    Measured here: on 2 shared cores under load, Open3D's spinning OpenMP workers made one
+    TSDF integration 70x slower (1.8 s vs 0.025 s per 160x120 view) than a single thread.
+    A no-op where libgomp cannot be loaded.
+    """
+    try:
+        gomp = ctypes.CDLL("libgomp.so.1")
+        before = int(gomp.omp_get_max_threads())
+    except (OSError, AttributeError):
+        yield
+        return
+    gomp.omp_set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        gomp.omp_set_num_threads(before)
+
+
+def fuse(source: DepthSource, config: FusionConfig = FusionConfig()) -> SurfaceCloud:
+    """TSDF-fuse every view of ``source`` -> surface points with colours and normals.
+
+    Normals come from the TSDF gradient, so they point out of the solid into free space.
+    """
+    from cloudstudio.io.cameras import import_open3d
+
+    o3d = import_open3d()
+    views = list(source.views())
+    if not views:
+        raise ValueError("the depth source yielded no views")
+    voxel = config.voxel or voxel_for_extent(_scene_extent(views), config.voxel_fraction)
+    vol = o3d.pipelines.integration.ScalableTSDFVolume(
+        voxel_length=voxel, sdf_trunc=config.trunc_voxels * voxel,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+    with openmp_threads(config.threads):
+        for rgb, depth, intr, c2w in views:
+            _integrate(o3d, vol, rgb, depth, intr, c2w, config.depth_max)
+        pcd = vol.extract_point_cloud()
+    pts = np.asarray(pcd.points, float)
+    if len(pts) == 0:
+        return SurfaceCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), voxel)
+    if pcd.has_normals():  # the TSDF gradient: already points into free space
+        normals = np.asarray(pcd.normals, float)
+    else:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+        normals = _orient_to_cameras(pts, np.asarray(pcd.normals, float),
+                                     np.stack([v[3][:3, 3] for v in views]))
+    return SurfaceCloud(pts, np.asarray(pcd.colors, float), normals, voxel)
+
+
+def _integrate(o3d, vol, rgb, depth, intr, c2w, depth_max: float) -> None:
+    from cloudstudio.io.cameras import c2w_to_open3d_extrinsic, intrinsics_to_open3d
+
+    d = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(rgb)), o3d.geometry.Image(d), depth_scale=1.0,
+        depth_trunc=depth_max, convert_rgb_to_intensity=False)
+    vol.integrate(rgbd, intrinsics_to_open3d(intr.without_distortion()), c2w_to_open3d_extrinsic(c2w))
+
+
+def _orient_to_cameras(points: np.ndarray, normals: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Flip each normal to face the nearest camera centre (cheap and right for inside-out rooms)."""
+    from scipy.spatial import cKDTree
+
+    _, k = cKDTree(centres).query(points)
+    flip = np.einsum("ij,ij->i", normals, centres[k] - points) < 0
+    normals = normals.copy()
+    normals[flip] *= -1
+    return normals
