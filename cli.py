@@ -40,8 +40,8 @@ class StageBars:
         if stage != self.stage:
             self.close()
             self.stage = stage
-            self.bar = tqdm(total=total, desc=self.LABELS.get(stage, stage), unit="frame"
-                            if stage in ("capture", "features", "mapping", "render") else "pair",
+            label = stage.split(":", 1)[1] if ":" in stage else self.LABELS.get(stage, stage)
+            self.bar = tqdm(total=total, desc=label, unit="pair" if stage == "matching" else "frame",
                             file=sys.stderr, dynamic_ncols=True, leave=True)
         if self.bar is not None:
             self.bar.total = total
@@ -112,6 +112,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "sfm":
         from cloudstudio.bench.sfm import main as bench_sfm
         return bench_sfm(args)
+    if args.suite == "hashgrid":
+        from cloudstudio.bench.hashgrid import main as bench_hashgrid
+        return bench_hashgrid(args)
     raise SystemExit(f"unknown benchmark suite {args.suite}")
 
 
@@ -172,8 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", help="write the figures to this JSON file")
     b.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
     b.add_argument("--work", default=None, help="keep working files here (default: a temp folder)")
+    b.add_argument("--max-side", type=int, default=None, help="working resolution (default: ingest's)")
+    b.add_argument("--sfm-side", type=int, default=None, help="SIFT resolution (default: ingest's)")
     p.set_defaults(func=_cmd_bench)
 
+    from cloudstudio.bench.hashgrid import add_parser as add_hashgrid_bench
+    add_hashgrid_bench(bsub)
     from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers as add_session
     add_session(sub)
     add_bench_parser(bsub)

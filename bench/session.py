@@ -17,8 +17,15 @@ control churn (host hands control to each viewer and back, during streaming) tha
 never saw as LeaderChanged. Extra figures (host CPU of the process, poses shown / sent) are
 printed, not written.
 
---nat cone|symmetric needs the network-namespace lab, which is not built yet: it exits with a
-message rather than measuring loopback under a NAT label.
+--nat cone|symmetric runs the same figures through the network-namespace NAT lab
+(editor/session/natlab.py; needs root, iproute2, iptables, coturn): the host behind a cone NAT,
+every viewer behind a second cone NAT or a symmetric one, coturn (STUN+TURN) and the mailbox on
+the lab's wan bridge, each side in its own process (`ip netns exec`); latency is host send to
+viewer ShowPose on the kernel's one CLOCK_MONOTONIC, over the poses shown during the `--seconds`
+window. No link delay is added. Viewers 2.. use the first viewer's scene cache (as the loopback
+run does), so scene_mb_per_s is the first viewer's and the others' joins are ICE + handshake.
+The roles apply natlab.prefer_direct_pairs (relay checks wait up to 1 s for direct ones, and
+a peer's check restarts ours); the ICE pair each viewer used is printed, not written.
 """
 
 from __future__ import annotations
@@ -169,17 +176,67 @@ async def run_bench(n_viewers: int, seconds: float, scene_mb: float, work: Path)
             "lost_control_messages": lost}
 
 
+def run_nat_bench(nat: str, n_viewers: int, seconds: float, scene_mb: float, work: Path) -> dict:
+    """The figures through the NAT lab (module docstring); blocking, drives role processes."""
+    from cloudstudio.editor.session import natlab
+    side = {"cone": "c", "symmetric": "s"}[nat]
+    lab = natlab.build_lab(work / "lab")
+    try:
+        host = natlab.host_role(lab, scene_mb=scene_mb)
+        viewers, firsts = [], []
+        for i in range(n_viewers):  # one after another, as invitations are used
+            code = host.expect("code", 60)["code"]
+            cache = natlab.viewer_cache(lab, "viewer1") if i else None  # as on a rejoin
+            viewers.append(natlab.viewer_role(lab, side, code, f"viewer{i + 1}", cache))
+            firsts.append(viewers[-1].expect("first_pose", 60))
+        t_a = time.monotonic()
+        time.sleep(seconds)
+        t_b = time.monotonic()
+        host.send("churn")
+        churned = host.expect("churned", 30)["epochs"]
+        time.sleep(1.0)
+        viewers[-1].send("sever")
+        rejoin = viewers[-1].expect("rejoined", 60)
+        host.send("stop")
+        hrep = host.expect("report", 30)
+        reps = [v.expect("report", 30) for v in viewers]
+    finally:
+        lab.close()
+    lat = [ms for rep in reps for ms in natlab.latencies_ms(
+        hrep, {"shown": [s for s in rep["shown"] if t_a <= s[2] <= t_b]})]
+    sc = reps[0]["scene"]
+    mb_s = hrep["scene_bytes"] / 1e6 / (sc["end"] - sc["start"]) if "end" in sc else 0.0
+    pairs = [f"{f['pair'][2]}->{f['pair'][3]}" for f in firsts]
+    print(f"NAT lab ({nat}, no link delay): ICE pairs at first pose {pairs}, after the rejoin "
+          f"{rejoin['pair'][2]}->{rejoin['pair'][3]}; poses matched {len(lat)}; joins "
+          f"{[round(f['first_pose_s'], 3) for f in firsts]}",
+          file=sys.stderr)
+    return {"viewers": n_viewers, "join_seconds": round(max(f["first_pose_s"] for f in firsts), 4),
+            "pose_latency_ms_p50": round(_percentile(lat, 50), 3),
+            "pose_latency_ms_p99": round(_percentile(lat, 99), 3),
+            "scene_mb_per_s": round(mb_s, 3), "rejoin_seconds": round(rejoin["seconds"], 3),
+            "lost_control_messages": sum(len(set(churned) - set(r["leaders"])) for r in reps)}
+
+
 def main(args) -> int:
-    if getattr(args, "nat", None):
-        from cloudstudio.io.errors import InputError
-        raise InputError(f"--nat {args.nat}: the network-namespace NAT lab is not built yet.",
-                         "Run without --nat for the loopback figures.")
+    nat = getattr(args, "nat", None)
+    if nat:
+        from cloudstudio.editor.session.natlab import unavailable
+        why = unavailable()
+        if why:
+            from cloudstudio.io.errors import InputError
+            raise InputError(f"--nat {nat}: {why}.",
+                             "Run as root with iproute2, iptables and coturn installed, or "
+                             "without --nat for the loopback figures.")
     with tempfile.TemporaryDirectory(prefix="cloudstudio-bench-session-") as tmp:
-        rec = asyncio.run(run_bench(args.viewers, args.seconds, args.scene_mb, Path(tmp)))
+        if nat:
+            rec = run_nat_bench(nat, args.viewers, args.seconds, args.scene_mb, Path(tmp))
+        else:
+            rec = asyncio.run(run_bench(args.viewers, args.seconds, args.scene_mb, Path(tmp)))
     for k in KEYS:
         print(f"{k:24s} {rec[k]}")
-    path = Path(args.json) if args.json else \
-        Path(__file__).resolve().parent / "results" / f"session-{args.viewers}.json"
+    name = f"session-{args.viewers}" + (f"-{nat}" if nat else "") + ".json"
+    path = Path(args.json) if args.json else Path(__file__).resolve().parent / "results" / name
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rec, indent=2) + "\n")
     print(f"wrote {path}", file=sys.stderr)

@@ -169,8 +169,10 @@ def segment_errors(est: np.ndarray, ref: np.ndarray, segments: list[np.ndarray])
     return float(np.median(rot)), float(np.median(cen))
 
 
-def run_scene(name: str, data: Path, work: Path) -> dict:
-    """Run one scene; returns the JSON record."""
+def run_scene(name: str, data: Path, work: Path, max_side: int | None = None,
+              sfm_side: int | None = None) -> dict:
+    """Run one scene; returns the JSON record. max_side / sfm_side override the working and
+    SIFT resolutions (for speed-against-error tables)."""
     from cloudstudio.io.errors import UserError
     ingest_kw: dict = {}
     record: dict = {"scene": name, "registered": 0, "total": 0, "rot_err_deg_median": None,
@@ -192,6 +194,14 @@ def run_scene(name: str, data: Path, work: Path) -> dict:
         source, ref = data / "room_video" / "room.mp4", None
     else:
         raise SystemExit(f"unknown scene {name!r}; choose from {', '.join(SCENES)}")
+    if max_side:
+        from cloudstudio.io.capture import CaptureConfig
+        base = ingest_kw.get("capture_config") or CaptureConfig()
+        ingest_kw["capture_config"] = CaptureConfig.from_dict({**base.to_dict(), "max_side": max_side})
+    if sfm_side:
+        from cloudstudio.io.sfm import SfMConfig
+        ingest_kw["sfm_config"] = SfMConfig(max_image_side=sfm_side)
+    record["settings"] = {"max_side": max_side, "sfm_side": sfm_side}
     try:
         summary, seconds, frames, scene = _ingest(source, work / f"{name}-project", **ingest_kw)
     except UserError as exc:
@@ -232,7 +242,7 @@ def main(args) -> int:
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="cloudstudio-bench-sfm-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
-        rec = run_scene(args.scene, data, work)
+        rec = run_scene(args.scene, data, work, getattr(args, "max_side", None), getattr(args, "sfm_side", None))
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)

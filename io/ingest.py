@@ -67,8 +67,9 @@ def ingest(source: Path | str, out: Path | str, overwrite: bool = False, capture
     """Make a project at `out` from the video or photo folder `source`.
 
     Args:
-        progress: progress(stage, done, total) with stage in "capture", "features", "matching",
-            "mapping"; raising from it cancels cleanly.
+        progress: progress(stage, done, total) with stage in "capture:<phase>" (e.g.
+            "capture:Selecting keyframes"), "features", "matching", "mapping"; raising from it
+            cancels cleanly.
     Raises:
         InputError / ProjectError / ReconstructionError (all UserError) with what to do.
     """
@@ -104,7 +105,7 @@ def _run_stages(project, info, capture_config, sfm_config, progress, cancel) -> 
     frames_dir.rmdir()  # capture builds it atomically itself
     with project.stage("capture") as rec:
         cap = capture.extract_keyframes(info, frames_dir, capture_config,
-                                        (lambda d, t, _m: progress("capture", d, t)) if progress else None)
+                                        (lambda d, t, m: progress(f"capture:{m}", d, t)) if progress else None)
         rec.update(frames_decoded=cap.stats.get("frames_decoded"), frames_kept=len(cap.frames),
                    warnings=cap.warnings, sizes=[list(s) for s in cap.distinct_sizes],
                    frames={p.name: src for p, src in zip(cap.frames, cap.source_indices)})

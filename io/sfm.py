@@ -52,6 +52,7 @@ class SfMConfig:
     max_image_side: int = 1280        # SIFT runs on frames downscaled to this longest side (px)
     max_features: int = 4096          # per image, at most ...
     pixels_per_feature: int = 150     # ... and one per this many pixels (640x480 -> 2048)
+    sift_first_octave: int = -1       # -1 upsamples 2x first (COLMAP's default); 0 is ~3.5x faster
     matching: str = "auto"            # auto | sequential | exhaustive
     exhaustive_max_images: int = 120  # auto: exhaustive up to this many photos
     overlap: int = 10                 # sequential neighbours matched per frame
@@ -127,8 +128,10 @@ def extract(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
     eo.num_threads = config.num_threads
     from PIL import Image
     with Image.open(frames[0]) as im:
-        area = im.size[0] * im.size[1]
-    eo.sift.max_num_features = int(min(config.max_features, max(1024, area // config.pixels_per_feature)))
+        scale = min(1.0, config.max_image_side / max(im.size))
+        area = im.size[0] * im.size[1] * scale * scale  # pixels SIFT actually sees
+    eo.sift.first_octave = config.sift_first_octave
+    eo.sift.max_num_features = int(min(config.max_features, max(1024, area / config.pixels_per_feature)))
     done = 0
     for group in _size_groups(frames):
         camera_id = -1

@@ -33,7 +33,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (total)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="default auto")
     p.add_argument("--seed", type=int, default=None, help="random seed of a new run (default 0)")
-    p.add_argument("--image-scale", type=float, default=None, help="resize the images by this factor")
+    p.add_argument("--image-scale", type=float, default=None,
+                   help="resize the images by this factor (a new run; default 1)")
     p.add_argument("--no-early-stop", action="store_true", help="do not stop when held-out PSNR plateaus")
     p.add_argument("--fresh", action="store_true", help="discard an existing model and start over")
     p.add_argument("--final-eval", action="store_true", help="PSNR and SSIM of every held-out view at the end")
@@ -108,56 +109,99 @@ class _ProgressBar:
         self.bar.set_postfix(post, refresh=True)
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    import shutil
-    import signal
+def torch_threads() -> int:
+    import torch
+    return torch.get_num_threads()
 
+
+def _run_with_sigint(trainer, bar):
+    """trainer.run with Ctrl-C turned into a cancel (stop after this step, save); a second
+    Ctrl-C raises KeyboardInterrupt. Signal handlers only exist on the main thread."""
+    import signal
+    import threading
+
+    def on_sigint(signum, frame):
+        if trainer.control.cancelled:
+            raise KeyboardInterrupt
+        print("\nStopping after this step and saving (Ctrl-C again to abort)...", file=sys.stderr)
+        trainer.control.cancel()
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    try:
+        return trainer.run(bar)
+    finally:
+        bar.bar.close()
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
+    """Print the outcome; returns the figures recorded in project.json's stages["train"]."""
     from cloudstudio.nerf.evaluate import evaluate_views
-    from cloudstudio.nerf.trainer import StopReason, TrainControl, TrainingDiverged
+    psnr = "n/a" if summary.eval_psnr is None else f"{summary.eval_psnr:.2f} dB"
+    print(f"Stopped ({summary.reason.value}) at step {summary.steps} after {summary.seconds / 60:.1f} min "
+          f"of training; held-out PSNR {psnr}. Model: {model_dir}")
+    record = {"reason": summary.reason.value, "steps": summary.steps, "train_seconds": round(summary.seconds, 1),
+              "eval_psnr": summary.eval_psnr, "preset": trainer.cfg.preset}
+    timed = trainer.step_seconds[4:]  # the first steps include one-off allocation and warm-up
+    if timed:
+        import statistics
+        per_step, cpu = statistics.median(timed), statistics.median(trainer.step_cpu_seconds[4:])
+        record.update(seconds_per_step=round(per_step, 4), cpu_seconds_per_step=round(cpu, 4))
+        print(f"Speed: median {per_step:.3f} s/step ({cpu:.3f} CPU-s/step, {torch_threads()} threads) over steps "
+              f"5-{len(trainer.step_seconds)} of this session "
+              f"({trainer.cfg.model.train_num_rays_per_batch / per_step:.0f} rays/s, device {trainer.device})")
+    if final_eval and trainer.eval_data is not None:
+        scores = evaluate_views(trainer.model, trainer.eval_data)
+        record.update(test_psnr=scores.mean_psnr, test_ssim=scores.mean_ssim)
+        print(f"Held-out views: PSNR {scores.mean_psnr:.2f} dB, SSIM {scores.mean_ssim:.4f}")
+    return record
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import contextlib
+    import shutil
+
+    from cloudstudio.io.project import PROJECT_FILE, Project
+    from cloudstudio.nerf.trainer import (
+        CallbackPoint,
+        StopReason,
+        TrainControl,
+        TrainingDiverged,
+    )
 
     project = Path(args.project)
     model_dir = project / "model"
     if args.fresh and model_dir.exists():
         shutil.rmtree(model_dir)
     cfg = _train_config(args, model_dir)
-    control = TrainControl()
-    trainer = build_trainer(project, cfg, control)
+    trainer = build_trainer(project, cfg, TrainControl())
     resumed = trainer.resume()
     print(f"{'Resuming at step ' + str(trainer.step_count) if resumed else 'Starting'}: preset {cfg.preset}, "
           f"{len(trainer.train_data)} training views, device {trainer.device}", file=sys.stderr)
-
-    def on_sigint(signum, frame):
-        if control.cancelled:
-            raise KeyboardInterrupt
-        print("\nStopping after this step and saving (Ctrl-C again to abort)...", file=sys.stderr)
-        control.cancel()
-
-    import threading
-    main_thread = threading.current_thread() is threading.main_thread()  # signals only work there
-    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
-    bar = _ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet)
+    # a bare dataset folder (transforms.json) has no project.json: no stage record, no log
+    proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None
+    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
     try:
-        summary = trainer.run(bar)
-    except TrainingDiverged as exc:
-        print(f"\nTraining failed: {exc}. The last good model is still in {model_dir}; try --fresh "
-              "with another --seed, or report the project.", file=sys.stderr)
-        return 1
+        with stage as record:
+            if proj is not None:
+                log = proj.logger()
+                log.info("train: resumed=%s at step %d, config %s", resumed, trainer.step_count,
+                         json.dumps(json.loads(cfg.to_json())))
+                trainer.add_callback(CallbackPoint.AFTER_EVAL, lambda t, step: log.info(
+                    "train: step %d, %.1f s, held-out PSNR %.3f dB", step, t.train_seconds, t.last_eval_psnr))
+            try:
+                summary = _run_with_sigint(trainer, _ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet))
+            except TrainingDiverged as exc:
+                print(f"\nTraining failed: {exc}. The last good model is still in {model_dir}; try --fresh "
+                      "with another --seed, or report the project.", file=sys.stderr)
+                record["error"] = str(exc)
+                return 1
+            record.update(_report(trainer, summary, model_dir, args.final_eval))
     finally:
-        bar.bar.close()
-        if main_thread:
-            signal.signal(signal.SIGINT, previous)
-    psnr = "n/a" if summary.eval_psnr is None else f"{summary.eval_psnr:.2f} dB"
-    print(f"Stopped ({summary.reason.value}) at step {summary.steps} after {summary.seconds / 60:.1f} min "
-          f"of training; held-out PSNR {psnr}. Model: {model_dir}")
-    timed = trainer.step_seconds[4:]  # the first steps include one-off allocation and warm-up
-    if timed:
-        import statistics
-        per_step = statistics.median(timed)
-        print(f"Speed: median {per_step:.3f} s/step over steps 5-{len(trainer.step_seconds)} of this session "
-              f"({cfg.model.train_num_rays_per_batch / per_step:.0f} rays/s, device {trainer.device})")
-    if args.final_eval and trainer.eval_data is not None:
-        scores = evaluate_views(trainer.model, trainer.eval_data)
-        print(f"Held-out views: PSNR {scores.mean_psnr:.2f} dB, SSIM {scores.mean_ssim:.4f}")
+        if proj is not None:
+            proj.close_log()
     return 130 if summary.reason is StopReason.CANCELLED else 0
 
 

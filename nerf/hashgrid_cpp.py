@@ -62,6 +62,10 @@ def missing_tools() -> str | None:
     if shutil.which(cxx) is None:
         return f"no C++ compiler ({cxx!r} not on PATH; install g++ or set CXX)"
     from torch.utils.cpp_extension import is_ninja_available
+    venv_bin = Path(sys.executable).parent
+    if shutil.which("ninja") is None and (venv_bin / "ninja").is_file():
+        # `pip install ninja` puts it next to python: found even when the venv is not activated
+        os.environ["PATH"] = f"{venv_bin}{os.pathsep}{os.environ.get('PATH', '')}"
     if not is_ninja_available():
         return "ninja is not installed (pip install ninja)"
     return None

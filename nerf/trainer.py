@@ -17,8 +17,9 @@ measured; the run stops when it has not improved by ``plateau_min_delta_db`` for
 accumulates across resumes, like the step count).
 
 Callbacks: ``add_callback(CallbackPoint.BEFORE_STEP, fn)`` etc., ``fn(trainer, step)``; the model's
-proposal annealing and update schedule are registered this way. Mixed precision (bf16 autocast)
-is used on CUDA only: its accuracy on CPU has not been measured yet.
+proposal annealing and update schedule are registered this way. ``mixed_precision`` is not
+applied yet: everything runs in float32 until bf16's effect on PSNR has been measured (DESIGN
+section 4 asks for bf16, not fp16, where mixed precision is used).
 
 Threads: ``run``/``step`` run on one worker thread (any); ``TrainControl.pause/resume/cancel`` may
 be called from any thread; callbacks and ``on_progress`` run on the worker thread.
@@ -194,8 +195,12 @@ class Trainer:
         self.add_callback(CallbackPoint.AFTER_STEP, lambda t, step: t.model.after_step(step))
         self._eval_batch = self._fixed_eval_rays()
         self._recent = deque(maxlen=20)  # seconds of recent steps, for the ETA
-        self.step_seconds: list[float] = []  # every completed step of this session (for timing reports)
-        self._snapshot = self.state_dict() if self.model_dir is None else None
+        # wall and CPU (all threads of this process) seconds of every completed step of this session:
+        # on a shared machine CPU seconds are the steadier measure
+        self.step_seconds: list[float] = []
+        self.step_cpu_seconds: list[float] = []
+        # state_dict() holds the live tensors: the snapshot must be a copy
+        self._snapshot = copy.deepcopy(self.state_dict()) if self.model_dir is None else None
         self._last_save_time = time.monotonic()
 
     # ------------------------------------------------------------------ callbacks, state
@@ -255,7 +260,14 @@ class Trainer:
         """Load model_dir's checkpoint if there is one; True when resumed."""
         if self.model_dir is None or not ckpt.has_checkpoint(self.model_dir):
             return False
-        self.load_state_dict(ckpt.load_checkpoint(self.model_dir, map_location=str(self.device)))
+        state = ckpt.load_checkpoint(self.model_dir, map_location=str(self.device))
+        same_frame = np.allclose(np.asarray(state["to_model"]), self.train_data.to_model, atol=1e-9)
+        if int(state["num_images"]) != len(self.train_data) or not same_frame:
+            from cloudstudio.io.errors import ProjectError
+            raise ProjectError(f"The model in '{self.model_dir}' was trained on other cameras "
+                               f"({state['num_images']} training views) than the project has now "
+                               f"({len(self.train_data)}).", "Train again from the start with --fresh.")
+        self.load_state_dict(state)
         return True
 
     def _rollback(self) -> None:
@@ -281,14 +293,12 @@ class Trainer:
 
     def step(self) -> StepResult:
         """One optimisation step (or a skipped one when the loss is not finite)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         step = self.step_count
         self._fire(CallbackPoint.BEFORE_STEP, step)
         batch = self.train_data.sample(self.cfg.model.train_num_rays_per_batch, self.batch_rng).to(self.device)
         rays = self.model.make_rays(batch.origins, batch.directions, batch.camera_indices)
-        use_amp = self.cfg.model.mixed_precision and self.device.type == "cuda"
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=use_amp):
-            out = self.model(rays, generator=self.sample_rng)
+        out = self.model(rays, generator=self.sample_rng)
         terms = self.model.losses(out, batch.rgb)
         loss = terms.total
         self._zero_grad()
@@ -296,6 +306,7 @@ class Trainer:
             self.nonfinite_in_a_row += 1
             if self.nonfinite_in_a_row >= self.cfg.max_nonfinite_in_a_row:
                 self._rollback()
+            self.train_seconds += time.perf_counter() - t0  # the budget counts wasted steps too
             return StepResult(self.step_count, float("nan"), float("nan"), skipped=True)
         self.nonfinite_in_a_row = 0
         loss.backward()
@@ -308,6 +319,7 @@ class Trainer:
         self.train_seconds += dt
         self._recent.append(dt)
         self.step_seconds.append(dt)
+        self.step_cpu_seconds.append(time.process_time() - c0)
         return StepResult(self.step_count, float(loss.detach()), psnr_from_mse(float(terms.rgb.detach())))
 
     def evaluate(self) -> float:

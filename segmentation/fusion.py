@@ -15,9 +15,8 @@ blow up memory and a table top still gets several voxels.
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Protocol, Sequence
@@ -25,6 +24,11 @@ from typing import Iterator, Protocol, Sequence
 import numpy as np
 
 from cloudstudio.io.cameras import Intrinsics
+
+# Measured here (2 shared cores under load): Open3D's OpenMP workers spin-waiting made one TSDF
+# integration 130x slower (1.8 s vs 0.014 s per 160x120 view). libgomp reads this once, when it
+# is first loaded, so it only helps when this module is imported before open3d / torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 View = tuple[np.ndarray, np.ndarray, Intrinsics, np.ndarray]
 
@@ -91,7 +95,6 @@ class FusionConfig:
     voxel_fraction: float = 1 / 200  # of the scene's largest extent: 5 m room -> 2.5 cm
     trunc_voxels: float = 4.0
     depth_max: float = 20.0
-    threads: int = 1  # OpenMP threads for Open3D (see openmp_threads)
 
 
 @dataclass
@@ -129,27 +132,6 @@ def backproject(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, stride: in
     return cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
 
 
-@contextlib.contextmanager
-def openmp_threads(n: int = 1):
-    """Limit OpenMP (libgomp, which Open3D uses) to ``n`` threads on the calling thread.
-
-    Measured here: on 2 shared cores under load, Open3D's spinning OpenMP workers made one
-    TSDF integration 70x slower (1.8 s vs 0.025 s per 160x120 view) than a single thread.
-    A no-op where libgomp cannot be loaded.
-    """
-    try:
-        gomp = ctypes.CDLL("libgomp.so.1")
-        before = int(gomp.omp_get_max_threads())
-    except (OSError, AttributeError):
-        yield
-        return
-    gomp.omp_set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        gomp.omp_set_num_threads(before)
-
-
 def fuse(source: DepthSource, config: FusionConfig = FusionConfig()) -> SurfaceCloud:
     """TSDF-fuse every view of ``source`` -> surface points with colours and normals.
 
@@ -165,10 +147,9 @@ def fuse(source: DepthSource, config: FusionConfig = FusionConfig()) -> SurfaceC
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=voxel, sdf_trunc=config.trunc_voxels * voxel,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
-    with openmp_threads(config.threads):
-        for rgb, depth, intr, c2w in views:
-            _integrate(o3d, vol, rgb, depth, intr, c2w, config.depth_max)
-        pcd = vol.extract_point_cloud()
+    for rgb, depth, intr, c2w in views:
+        _integrate(o3d, vol, rgb, depth, intr, c2w, config.depth_max)
+    pcd = vol.extract_point_cloud()
     pts = np.asarray(pcd.points, float)
     if len(pts) == 0:
         return SurfaceCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), voxel)

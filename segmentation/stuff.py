@@ -33,13 +33,15 @@ FLOOR, WALL, CEILING = 1, 2, 3
 class StuffConfig:
     """Distances in voxels of the fused cloud unless named *_m (world units)."""
 
-    inlier_voxels: float = 1.5
+    inlier_voxels: float = 1.5         # RANSAC inlier distance
+    assign_voxels: float = 0.6         # a point joins a stuff plane within this (a lamp's 3 cm base
+                                       # is not floor; TSDF zero crossings are sub-voxel accurate)
     max_planes: int = 14
     min_plane_m2: float = 0.6          # smaller planes are furniture faces, not room boundaries
     angle_deg: float = 12.0            # horizontal / vertical tolerance
     behind_fraction: float = 0.01      # at most this fraction of all points may lie behind a boundary
     floor_below_camera_m: float = 1.0
-    normal_agree: float = 0.8          # |cos| between point normal and plane normal to join it
+    normal_agree: float = 0.5          # |cos| between point normal and plane normal to join it
 
 
 @dataclass
@@ -134,6 +136,7 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
             cands.append((WALL, n, d, area, 0.0))
     cands = _one_floor_one_ceiling(cands)
     best = np.full(n_pts, np.inf)
+    thresh = cfg.assign_voxels * cloud.voxel
     for k, (cls, n, d, area, _) in enumerate(cands):
         dist = np.abs(cloud.points @ n + d)
         agree = np.abs(cloud.normals @ n) > cfg.normal_agree

@@ -26,9 +26,9 @@ event on stdout and commands on stdin. Latency is measured across processes with
 time.monotonic (CLOCK_MONOTONIC is one clock for the whole kernel; network namespaces do not
 change it).
 
-Needs root, iproute2 (``ip``), iptables and coturn (``turnserver``); ``unavailable()`` says
-which is missing. Thread affinity: the driver (NatLab, Role) is synchronous, one thread plus a
-reader thread per role process.
+Needs root, iproute2 (``ip``, ``ss``), iptables, coturn (``turnserver``) and util-linux
+(``setpriv``); ``unavailable()`` says which is missing. Thread affinity: the driver (NatLab,
+Role) is synchronous, one thread plus a reader thread per role process.
 """
 
 from __future__ import annotations
@@ -52,17 +52,25 @@ SIDES = {"h": ("cone", 11), "c": ("cone", 12), "s": ("symmetric", 13)}  # key: (
 
 
 def unavailable() -> str | None:
-    """Why the lab cannot be built here (None when it can, as far as tools go)."""
+    """Why the lab cannot be built here (None when it can): not root, a tool missing, or the
+    kernel/sandbox refuses network namespaces (tried with a throw-away one)."""
     if os.geteuid() != 0:
         return "the NAT lab needs root (network namespaces, iptables)"
-    for tool, pkg in (("ip", "iproute2"), ("iptables", "iptables"), ("turnserver", "coturn")):
+    for tool, pkg in (("ip", "iproute2"), ("iptables", "iptables"), ("turnserver", "coturn"),
+                      ("setpriv", "util-linux")):
         if shutil.which(tool) is None:
             return f"the NAT lab needs `{tool}` (apt-get install {pkg})"
+    probe = f"csnlprobe{secrets.token_hex(3)}"
+    res = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True,
+                         check=False)
+    if res.returncode != 0:
+        return f"cannot create a network namespace here: {res.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", probe], capture_output=True, check=False)
     return None
 
 
 def _run(*argv: str) -> str:
-    res = subprocess.run(argv, capture_output=True, text=True, timeout=20)
+    res = subprocess.run(argv, capture_output=True, text=True, timeout=20, check=False)
     if res.returncode != 0:
         raise RuntimeError(f"natlab: `{' '.join(argv)}` failed: {res.stderr.strip()}")
     return res.stdout
@@ -78,6 +86,7 @@ class NatLab:
     turn_password: str = field(default_factory=lambda: secrets.token_hex(12))
     namespaces: list[str] = field(default_factory=list)
     procs: list[subprocess.Popen] = field(default_factory=list)
+    readers: list[threading.Thread] = field(default_factory=list)
 
     def ns(self, role: str) -> str:
         return f"{self.prefix}-{role}"
@@ -115,9 +124,16 @@ class NatLab:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(3)
+        for t in self.readers:  # they end at the EOF of a process that exited
+            t.join(3)
+        for p in self.procs:
+            for pipe in (p.stdin, p.stdout):
+                if pipe is not None:
+                    pipe.close()
         errors = []
         for name in reversed(self.namespaces):
-            res = subprocess.run(["ip", "netns", "del", name], capture_output=True, text=True)
+            res = subprocess.run(["ip", "netns", "del", name], capture_output=True, text=True,
+                                 check=False)
             if res.returncode != 0:
                 errors.append(f"{name}: {res.stderr.strip()}")
         self.namespaces.clear()
@@ -182,20 +198,19 @@ def _make_home(lab: NatLab, side: str, nat: str, net: int) -> None:
     lab.sh(lan, "ip", "route", "add", "default", "via", f"10.77.{net}.1")
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM it when the driver dies (kept across `ip netns exec`'s
-    exec), so a killed test leaves no coturn or role process holding a namespace."""
-    import ctypes
-    import signal
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+def _spawn(lab: NatLab, role: str, argv: list[str], log_name: str,
+           events: bool = True) -> subprocess.Popen:
+    """Start argv in namespace `role`; stderr (and stdout unless `events`) to a log file.
 
-
-def _spawn(lab: NatLab, role: str, argv: list[str], log_name: str) -> subprocess.Popen:
-    log = open(lab.work / log_name, "w", encoding="utf-8")
-    p = subprocess.Popen(lab.exec_argv(role, *argv), stdin=subprocess.PIPE,
-                         stdout=subprocess.PIPE, stderr=log, text=True, bufsize=1,
-                         preexec_fn=_die_with_parent)
-    log.close()  # the child holds its own copy
+    `setpriv --pdeathsig TERM` (util-linux; kept across `ip netns exec`, which execs in place)
+    ends the process when the driver dies, so a killed test leaves no coturn or role process
+    holding a namespace; it replaces a preexec_fn, which is unsafe with the reader threads.
+    """
+    pipe = subprocess.PIPE
+    with open(lab.work / log_name, "w", encoding="utf-8") as log:  # the child has its own copy
+        p = subprocess.Popen(lab.exec_argv(role, "setpriv", "--pdeathsig", "TERM", "--", *argv),
+                             stdin=pipe if events else None, stdout=pipe if events else log,
+                             stderr=log, text=True, bufsize=1)
     lab.procs.append(p)
     return p
 
@@ -210,7 +225,7 @@ def _start_coturn(lab: NatLab) -> None:
             "--realm=natlab.test", "--fingerprint", "--no-tls", "--no-dtls", "--no-cli",
             "--no-tcp-relay", f"--userdb={d / 'turndb'}", f"--pidfile={d / 'turn.pid'}",
             "--log-file=stdout", "--simple-log"]
-    p = _spawn(lab, "wan", argv, "turnserver.log")
+    p = _spawn(lab, "wan", argv, "turnserver.log", events=False)
     deadline = time.monotonic() + 10
     while f"{WAN_ADDR}:{TURN_PORT}" not in lab.sh("wan", "ss", "-Hlun"):
         if p.poll() is not None or time.monotonic() > deadline:
@@ -233,7 +248,9 @@ class Role:
         argv = [sys.executable, "-m", "cloudstudio.editor.session.natlab", *args]
         self.proc = _spawn(lab, ns_role, argv, f"{name}.log")
         self.events: queue.Queue = queue.Queue()
-        threading.Thread(target=self._read, daemon=True, name=f"natlab-{name}").start()
+        reader = threading.Thread(target=self._read, daemon=True, name=f"natlab-{name}")
+        reader.start()
+        lab.readers.append(reader)
 
     def _read(self) -> None:
         for line in self.proc.stdout:
@@ -264,16 +281,26 @@ class Role:
         return self.proc.wait(timeout_s)
 
 
-def host_role(lab: NatLab, side: str = "h", scene_mb: float = 0.2) -> Role:
+def host_role(lab: NatLab, side: str = "h", scene_mb: float = 0.2,
+              relay_grace: float = 1.0) -> Role:
+    """The sharing host in lan-`side`, `scene_mb` MB of random scene, prefer_direct_pairs."""
     args = ["host", "--mailbox", lab.mailbox_url, "--address", lab.lan_addr(side),
-            "--scene-mb", str(scene_mb)]
+            "--scene-mb", str(scene_mb), "--relay-grace", str(relay_grace)]
     return Role(lab, f"lan-{side}", args + [a for s in lab.ice_specs() for a in ("--ice", s)],
                 f"host-{side}")
 
 
-def viewer_role(lab: NatLab, side: str, code: str, name: str) -> Role:
+def viewer_cache(lab: NatLab, name: str) -> Path:
+    return lab.work / f"out-{name}" / ".cache"
+
+
+def viewer_role(lab: NatLab, side: str, code: str, name: str, cache: Path | None = None,
+                relay_grace: float = 1.0) -> Role:
+    """A viewer in lan-`side`; `cache`: a scene cache folder to use (default its own, empty)."""
     args = ["viewer", code, "--name", name, "--mailbox", lab.mailbox_url,
-            "--address", lab.lan_addr(side), "--out", str(lab.work / f"out-{name}")]
+            "--relay-grace", str(relay_grace),
+            "--address", lab.lan_addr(side), "--out", str(lab.work / f"out-{name}"),
+            "--cache", str(cache or viewer_cache(lab, name))]
     return Role(lab, f"lan-{side}", args + [a for s in lab.ice_specs() for a in ("--ice", s)],
                 name)
 
@@ -282,6 +309,63 @@ def latencies_ms(host_report: dict, viewer_report: dict) -> list[float]:
     """Host send -> viewer ShowPose, ms, for every (epoch, seq) the host sent and it showed."""
     sent = {(e, s): t for e, s, t in host_report["sent"]}
     return [(t - sent[(e, s)]) * 1e3 for e, s, t in viewer_report["shown"] if (e, s) in sent]
+
+
+# ---------------------------------------------------------------- proposed for transport.py
+
+
+def prefer_direct_pairs(grace_s: float = 1.0) -> None:
+    """Make aioice check relay pairs only after `grace_s` while direct pairs are pending.
+
+    Measured in this lab (cone NAT to cone NAT, both with TURN configured): aiortc's offerer
+    is ICE-controlling and nominates aggressively, so the FIRST pair to succeed wins and the
+    remaining checks are cancelled. The first direct check of each side usually meets the
+    peer's NAT before the peer has sent anything (dropped, as a real NAT does), its
+    retransmission comes 0.5 s later (aioice RETRY_RTO), and aioice does not restart an
+    In-Progress check when the peer's check arrives (RFC 8445 7.3.1.4); meanwhile the relay
+    pair succeeds within milliseconds, so 4 runs in 8 settled on TURN although hole punching
+    worked (8 in 8 direct with this patch). Two changes: relay checks wait up to `grace_s`
+    while direct pairs are pending (a relay-only path, symmetric NAT, opens up to `grace_s`
+    later), and an incoming check restarts our in-progress check on the same pair (RFC 8445
+    7.3.1.4), which saves the 0.5 s retransmission. Process-wide and idempotent; grace_s <= 0
+    does nothing (aioice as it is).
+    """
+    import asyncio
+
+    from aioice import ice
+    if grace_s <= 0 or getattr(ice.Connection.check_start, "_cloudstudio", False):
+        return
+    original, State = ice.Connection.check_start, ice.CandidatePair.State
+
+    def relayed(pair) -> bool:
+        return "relay" in (pair.local_candidate.type, pair.remote_candidate.type)
+
+    async def check_start(self, pair) -> None:
+        loop = asyncio.get_running_loop()
+        t0 = self.__dict__.setdefault("_cloudstudio_first_check", loop.time())
+        if relayed(pair):
+            # In progress while waiting, so the 20 ms pacing loop moves on to other pairs.
+            self.check_state(pair, State.IN_PROGRESS)
+            while loop.time() < t0 + grace_s and not self._nominated and any(
+                    p.state in (State.FROZEN, State.WAITING, State.IN_PROGRESS)
+                    and not relayed(p) for p in self._check_list):
+                await asyncio.sleep(0.02)
+        await original(self, pair)
+    original_incoming = ice.Connection.check_incoming
+
+    def check_incoming(self, message, addr, protocol) -> None:
+        # RFC 8445 7.3.1.4: the peer's check just came through, so the path is open now:
+        # restart our own in-progress check on that pair rather than wait for its retry.
+        for pair in self._check_list:
+            if (pair.protocol is protocol and pair.remote_addr == addr and not relayed(pair)
+                    and pair.state == State.IN_PROGRESS and pair.task is not None):
+                pair.task.cancel()
+                pair.task = None
+                self.check_state(pair, State.WAITING)
+        original_incoming(self, message, addr, protocol)
+    check_start._cloudstudio = True
+    ice.Connection.check_start = check_start
+    ice.Connection.check_incoming = check_incoming
 
 
 # ---------------------------------------------------------------- roles (inside a namespace)
@@ -312,6 +396,7 @@ async def _commands():
 
 async def _mailbox_role(a) -> int:
     import asyncio
+
     from .signalling import in_reactor, reactor
 
     def listen():
@@ -331,6 +416,7 @@ async def _mailbox_role(a) -> int:
 def _transport(a):
     from .cli_commands import _ice_servers
     from .transport import TransportConfig
+    prefer_direct_pairs(a.relay_grace)
     return TransportConfig(ice_servers=_ice_servers(a.ice), host_addresses=(a.address,),
                            open_timeout_s=10.0)
 
@@ -339,10 +425,11 @@ async def _host_role(a) -> int:
     """Share a random scene; stream poses at 60 Hz; commands: `churn`, `stop`."""
     import asyncio
     import tempfile
+
     from .codec import Pose
     from .machines import BytesScene
     from .package import pack_scene
-    from .runtime import HostSession, InviteFailed, Invited
+    from .runtime import HostSession, Invited, InviteFailed
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "model").mkdir()
         (Path(tmp) / "project.json").write_text('{"schema": 1}')
@@ -379,10 +466,12 @@ async def _host_role(a) -> int:
     async for cmd in _commands():
         if cmd == "churn":  # hand control to each viewer and back, 50 ms apart
             for name in [s.name for s in host.machine.slots.values() if s.name]:
-                for act in (lambda: host.grant_to(name), host.take_control):
-                    act()
-                    churned.append(host.machine.epoch)
-                    await asyncio.sleep(0.05)
+                host.grant_to(name)
+                churned.append(host.machine.epoch)
+                await asyncio.sleep(0.05)
+                host.take_control()
+                churned.append(host.machine.epoch)
+                await asyncio.sleep(0.05)
             _say("churned", epochs=churned)
         elif cmd == "stop":
             break
@@ -399,6 +488,7 @@ async def _viewer_role(a) -> int:
     """Join with the code; report poses; commands: `sever` (cut the link, time the rejoin),
     `leave`. Ends by itself when the host ends the session."""
     import asyncio
+
     from .machines import LeaderChanged, SceneProgress, SceneReady, ShowPose
     from .runtime import SceneCache, ViewerSession
     from .signalling import WrongCodeError
@@ -421,7 +511,7 @@ async def _viewer_role(a) -> int:
         elif isinstance(e, SceneReady):
             info["scene"]["end"] = now
     viewer = ViewerSession(a.code, name=a.name, mailbox_url=a.mailbox, transport=_transport(a),
-                           cache=SceneCache(Path(a.out) / ".cache"), out_dir=a.out, on_effect=on)
+                           cache=SceneCache(a.cache), out_dir=a.out, on_effect=on)
     t0 = time.monotonic()
     try:
         await viewer.join()
@@ -447,10 +537,10 @@ async def _viewer_role(a) -> int:
                 return
     reader = asyncio.ensure_future(commands())
     while not reader.done() and viewer.machine.state not in TERMINAL:
+        if viewer.current_link() is not None:  # the pair in use last, before the session ends
+            info["final"] = _link_info(viewer.current_link())
         await asyncio.sleep(0.05)
     reader.cancel()
-    if viewer.current_link() is not None:  # ICE may switch pairs after the first pose
-        info["final"] = _link_info(viewer.current_link())
     await viewer.leave()
     _say("report", shown=shown, attempts=viewer.attempt, state=viewer.machine.state.value, **info)
     return 0
@@ -460,7 +550,8 @@ def main(argv: list[str]) -> int:
     import argparse
     import asyncio
     import logging
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="%(relativeCreated)7.0f ms %(name)s %(message)s")
     p = argparse.ArgumentParser(prog="natlab", description="a NAT lab role (run by the driver)")
     sub = p.add_subparsers(dest="role", required=True)
     m = sub.add_parser("mailbox")
@@ -472,11 +563,14 @@ def main(argv: list[str]) -> int:
             r.add_argument("code")
             r.add_argument("--name", required=True)
             r.add_argument("--out", required=True)
+            r.add_argument("--cache", required=True, help="scene cache folder")
         else:
             r.add_argument("--scene-mb", type=float, default=0.2)
         r.add_argument("--mailbox", required=True)
         r.add_argument("--address", required=True, help="the only host candidate address")
         r.add_argument("--ice", action="append", required=True)
+        r.add_argument("--relay-grace", type=float, default=1.0,
+                       help="seconds relay pairs wait for direct ones (0: aioice as it is)")
     a = p.parse_args(argv)
     role = {"mailbox": _mailbox_role, "host": _host_role, "viewer": _viewer_role}[a.role]
     return asyncio.run(role(a))

@@ -9,11 +9,16 @@
 //   Output (N, L*F) level-major.
 // Parallelism (OpenMP, at::get_num_threads() threads; torch ships libgomp.so.1, the same
 // soname, so one OpenMP runtime is loaded):
-//   forward and the position gradient: over points;
-//   table gradient (and, fused into it, the position gradient): over levels (levels own disjoint table rows, so no atomics and a
+//   forward, and the position gradient alone (frozen table): over chunks of points;
+//   table gradient: over levels (levels own disjoint table rows, so no atomics and a
 //   deterministic sum), interleaved (static,1) so dense and hashed levels spread over threads;
 //   when there are >= 2x more threads than levels, each level is also split over point
-//   ranges into private buffers that are then added (still deterministic).
+//   ranges into private buffers that are then added (still deterministic). When both
+//   gradients are wanted the position gradient is fused into that pass (per-thread (n,3)
+//   partials added in thread order), so each cell is located once per backward.
+// Every pass prefetches the rows of the cell PF points ahead (software prefetch): the table
+// (~50 MB for nerfacto) does not fit L2, and the random reads are then overlapped.
+// No -march=native / AVX-512 paths: the gathers are latency-bound, not arithmetic-bound.
 #include <torch/extension.h>
 #include <omp.h>
 
@@ -74,7 +79,9 @@ inline void locate(const scalar_t* p, const Levels& lv, int64_t l, Cell<scalar_t
 // Visit points [p0, p1) of level l in order, locating each cell PF points ahead and
 // prefetching its 8 rows of mem (read or write), so random table accesses overlap.
 constexpr int PF = 8;
-constexpr int64_t CHUNK = 512;  // points per task: one level's cells stay in a small ring
+// Points per task of the point-parallel passes; a task sweeps them level by level, so one
+// level's rows are touched together (measured ~2.7x faster forward than point-by-point).
+constexpr int64_t CHUNK = 512;
 
 template <typename scalar_t, bool WRITE, typename Body>
 inline void for_cells(const scalar_t* x, const Levels& lv, int64_t l, int64_t p0, int64_t p1,

@@ -44,7 +44,8 @@ def test_model_frame_holds_the_cameras_and_rays_match_pixel_rays(scene: SceneDat
 def test_a_point_on_a_model_ray_projects_back_to_its_pixel_in_the_capture_frame(scene: SceneData) -> None:
     T = model_similarity(scene)
     data = RayDataset(scene, scene.train_indices, T)
-    flat = torch.tensor([0, 64 * 10 + 7, int(data.offsets[2]) + 64 * 47 + 63])  # (0,0), (7,10) of img 0, (63,47) of img 2
+    # pixels (0, 0) and (7, 10) of image 0, (63, 47) of image 2
+    flat = torch.tensor([0, 64 * 10 + 7, int(data.offsets[2]) + 64 * 47 + 63])
     b = data.rays_of_pixels(flat)
     p_model = (b.origins + 0.7 * b.directions).double().numpy()
     p_cap = p_model @ data.to_capture[:3, :3].T + data.to_capture[:3, 3]

@@ -134,7 +134,8 @@ def test_cli_render_pose_file_equals_the_view_it_copies(trained, tmp_path) -> No
     from cloudstudio.io.errors import InputError
     root, scene, _t = trained
     pose = tmp_path / "pose.json"
-    pose.write_text(json.dumps({"c2w": scene.c2w[5].tolist(), "intrinsics": scene.intrinsics[5].scaled(0.25).to_dict()}))
+    doc = {"c2w": scene.c2w[5].tolist(), "intrinsics": scene.intrinsics[5].scaled(0.25).to_dict()}
+    pose.write_text(json.dumps(doc))
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     assert _cli(["render", str(root), "--pose", str(pose), "-o", str(a), "--what", "accumulation"]) == 0
     assert _cli(["render", str(root), "--view", "5", "--scale", "0.25", "-o", str(b), "--what", "accumulation"]) == 0
@@ -147,15 +148,22 @@ def test_cli_render_pose_file_equals_the_view_it_copies(trained, tmp_path) -> No
         _cli(["render", str(root), "--view", "99", "-o", str(a)])
 
 
-def test_cli_train_resumes_and_refuses_another_preset(trained, tmp_path) -> None:
-    import shutil
+def test_cli_train_resumes_a_project_records_the_stage_and_refuses_another_preset(trained, tmp_path) -> None:
+    import json
 
-    from cloudstudio.io.errors import InputError
+    from cloudstudio.io.errors import InputError, ProjectError
+    from cloudstudio.io.importer import import_dataset
+    from cloudstudio.nerf.cli_commands import build_trainer
     root, _scene, _t = trained
-    proj = tmp_path / "p"
-    shutil.copytree(root, proj, ignore=shutil.ignore_patterns("video.mp4", "depth", "instance", "semantic"))
-    # the copied model (8 steps, tiny config) resumes with its own config: 2 more steps
-    assert _cli(["train", str(proj), "--max-steps", "10", "-q", "--device", "cpu"]) == 0
-    assert torch.load(proj / "model" / "checkpoint.pt", weights_only=True)["step"] == 10
+    proj = import_dataset(root / "transforms.json", tmp_path / "p")
+    build_trainer(proj, tiny_config(max_steps=3)).run()  # a tiny model, as if a run had been killed
+    assert _cli(["train", str(proj), "--max-steps", "5", "-q", "--device", "cpu"]) == 0  # resumes, its config
+    assert torch.load(proj / "model" / "checkpoint.pt", weights_only=True)["step"] == 5
+    stage = json.loads((proj / "project.json").read_text())["stages"]["train"]
+    assert stage["ok"] and stage["steps"] == 5 and stage["preset"] == "cpu-fast"
+    assert "train: " in (proj / "logs" / "cloudstudio.log").read_text()
     with pytest.raises(InputError, match="cpu-fast"):
         _cli(["train", str(proj), "--preset", "nerfacto", "-q"])
+    # the fixture's model was trained on the scene's own 9-view split, the project has 10 train views
+    with pytest.raises(ProjectError, match="other cameras"):
+        Trainer(tiny_config(), build_trainer(proj, tiny_config()).train_data, None, root / "model").resume()

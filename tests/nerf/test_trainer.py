@@ -111,13 +111,17 @@ def _inject_nan(t: Trainer, calls: set[int]) -> list[int]:
     return counter
 
 
-def test_a_nan_loss_is_skipped_and_repeated_ones_roll_back(data, tmp_path) -> None:
+@pytest.mark.parametrize("on_disk", [True, False])
+def test_a_nan_loss_is_skipped_and_repeated_ones_roll_back(data, tmp_path, on_disk: bool) -> None:
     train, _ = data
-    t = Trainer(tiny_config(max_steps=100, max_nonfinite_in_a_row=3), train, None, tmp_path / "model")
+    t = Trainer(tiny_config(max_steps=100, max_nonfinite_in_a_row=3), train, None,
+                tmp_path / "model" if on_disk else None)
+    good_step, good = 0, _params(t)  # without a model folder: the in-memory snapshot of step 0
     for _ in range(2):
         t.step()
-    t.save()  # last good checkpoint: step 2
-    good = _params(t)
+    if on_disk:
+        t.save()  # last good checkpoint: step 2
+        good_step, good = 2, _params(t)
     t.step()
     t.step()  # step 4, parameters moved on
     _inject_nan(t, {1, 3, 4, 5})
@@ -128,10 +132,10 @@ def test_a_nan_loss_is_skipped_and_repeated_ones_roll_back(data, tmp_path) -> No
     assert not t.step().skipped and t.step_count == 5  # call 2: fine
     assert t.step().skipped and t.step().skipped  # calls 3, 4: two in a row, no rollback yet
     assert t.step_count == 5
-    assert t.step().skipped  # call 5: third in a row -> back to the checkpoint of step 2
-    assert t.step_count == 2 and t.rollbacks == 1
+    assert t.step().skipped  # call 5: third in a row -> back to the last good state
+    assert t.step_count == good_step and t.rollbacks == 1
     assert all(torch.equal(good[k], v) for k, v in _params(t).items() if k != "_extra_state")
-    assert not t.step().skipped and t.step_count == 3
+    assert not t.step().skipped and t.step_count == good_step + 1
 
 
 def test_endless_nan_raises_after_the_allowed_rollbacks(data) -> None:

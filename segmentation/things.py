@@ -1,0 +1,222 @@
+"""Things: what is not stuff, as voxel connected components, split and merged by support rules,
+then given a class by size and shape rules (no learned model).
+
+Coordinates: heights are along ``up`` measured from the floor height ``floor_h`` (world units,
+metres for the synthetic rooms); footprints are in the plane orthogonal to up.
+
+Steps (each rule says why):
+1. occupied voxels -> 26-connected components (scipy.ndimage.label on a dense grid of the
+   things' bounding box: a room at 3 cm is ~2 M cells, cheap);
+2. legs: a component whose top meets another's bottom and whose footprint centre lies inside
+   the other's footprint hangs under it (table legs lose contact with the top because the
+   underside of a table top is never seen) -> merged;
+3. objects on a support: for each large up-facing slab (a table top), the parts above it that
+   are low (< ``max_object_h``) and stand inside its footprint become their own instances (a cup
+   on a table touches the table in 3D; a chair's back rises too high, a sofa's arms lie on the
+   footprint's edge);
+4. tiny components are dropped;
+5. class by rules measured on the synthetic furniture (io.synthetic_layouts): standing on
+   something -> object; tall and thin -> lamp; tall -> shelf; a top face covering most of the
+   footprint -> table; long -> sofa; knee-to-chest high -> chair; else object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TABLE, CHAIR, SOFA, SHELF, LAMP, OBJECT = 4, 5, 6, 7, 8, 9
+
+
+@dataclass(frozen=True)
+class ThingsConfig:
+    """Sizes in world units (metres) unless *_voxels."""
+
+    min_voxels: int = 30
+    min_support_m2: float = 0.2
+    max_object_h: float = 0.3
+    inside_fraction: float = 0.9
+    up_normal: float = 0.9       # cos: a point faces up
+    leg_gap_voxels: float = 3.0
+
+
+@dataclass
+class Thing:
+    """One instance: indices into the input points, class id, bottom/top heights over the floor."""
+
+    indices: np.ndarray
+    cls: int
+    bottom: float
+    top: float
+
+
+def _frame(up: np.ndarray) -> np.ndarray:
+    """(3,3) rows = (e1, e2, up): a right-handed frame with up as third axis."""
+    a = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(up, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(up, e1), up])
+
+
+def _components(cells: np.ndarray) -> np.ndarray:
+    """26-connected component label (>= 0) of each integer cell (N,3)."""
+    from scipy import ndimage
+
+    if len(cells) == 0:
+        return np.zeros(0, int)
+    lo = cells.min(0)
+    c = cells - lo
+    grid = np.zeros(c.max(0) + 1, bool)
+    grid[tuple(c.T)] = True
+    lab, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    return lab[tuple(c.T)] - 1
+
+
+def segment_things(points: np.ndarray, normals: np.ndarray, up: np.ndarray, floor_h: float,
+                   voxel: float, cfg: ThingsConfig = ThingsConfig()) -> list[Thing]:
+    """Instances among ``points`` (N,3) world with ``normals`` (N,3); see the module docstring."""
+    if len(points) == 0:
+        return []
+    R = _frame(np.asarray(up, float))
+    local = points @ R.T
+    local[:, 2] -= floor_h
+    cells = np.floor(local / voxel).astype(np.int64)
+    comp = _components(cells)
+    groups = [np.flatnonzero(comp == k) for k in range(comp.max() + 1)]
+    groups = _merge_legs(groups, local, voxel, cfg)
+    facing_up = normals @ R[2] > cfg.up_normal
+    out: list[np.ndarray] = []
+    for g in groups:
+        out += _split_on_supports(g, local, facing_up, voxel, cfg)
+    things = []
+    for g in out:
+        if len(np.unique(cells[g], axis=0)) < cfg.min_voxels:
+            continue
+        z = local[g, 2]
+        things.append(Thing(g, classify(local[g], facing_up[g], voxel), float(z.min()), float(z.max())))
+    return things
+
+
+def _merge_legs(groups: list[np.ndarray], local: np.ndarray, voxel: float, cfg: ThingsConfig) -> list[np.ndarray]:
+    """Union components that belong together though the surface between them was not seen:
+    - a leg: its top meets a bigger component's bottom and its footprint centre lies under it;
+    - stacked parts (a lamp's base, pole and shade): one footprint centre lies inside the
+      other's footprint box and they do not overlap in height (what stands on a table merges
+      too, and is split off again by the support rule)."""
+    boxes = [(local[g].min(0), local[g].max(0)) for g in groups]
+    parent = list(range(len(groups)))
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    inside = lambda a, b: bool(np.all((boxes[a][0][:2] + boxes[a][1][:2]) / 2 >= boxes[b][0][:2])
+                               and np.all((boxes[a][0][:2] + boxes[a][1][:2]) / 2 <= boxes[b][1][:2]))
+    gap = cfg.leg_gap_voxels * voxel
+    for a in range(len(groups)):
+        for b in range(len(groups)):
+            if a == b or len(groups[b]) < len(groups[a]):
+                continue
+            leg = abs(boxes[a][1][2] - boxes[b][0][2]) <= gap and inside(a, b)
+            apart = boxes[a][1][2] <= boxes[b][0][2] + gap or boxes[b][1][2] <= boxes[a][0][2] + gap
+            coaxial = apart and (inside(a, b) or inside(b, a))
+            if leg or coaxial:
+                parent[root(a)] = root(b)
+    merged: dict[int, list[np.ndarray]] = {}
+    for k, g in enumerate(groups):
+        merged.setdefault(root(k), []).append(g)
+    return [np.concatenate(v) for v in merged.values()]
+
+
+def _footprint(xy_cells: np.ndarray, lo: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(shape) bool grid of the filled 2D footprint of integer cells (K,2) offset by ``lo``:
+    what stands on a table top hides the top, so holes are filled and gaps closed."""
+    from scipy import ndimage
+
+    grid = np.zeros(shape, bool)
+    c = xy_cells - lo
+    ok = np.all((c >= 0) & (c < shape), axis=1)
+    grid[tuple(c[ok].T)] = True
+    grid = ndimage.binary_closing(grid, np.ones((3, 3), bool), iterations=2, border_value=0)
+    return ndimage.binary_fill_holes(grid)
+
+
+def _split_on_supports(g: np.ndarray, local: np.ndarray, facing_up: np.ndarray, voxel: float,
+                       cfg: ThingsConfig) -> list[np.ndarray]:
+    """Split off low parts standing inside a large up-facing slab's footprint (rule 3)."""
+    from scipy import ndimage
+
+    up_pts = g[facing_up[g]]
+    if len(up_pts) == 0:
+        return [g]
+    bins = np.floor(local[up_pts, 2] / voxel).astype(int)
+    cells_xy = np.floor(local[g, :2] / voxel).astype(int)
+    lo = cells_xy.min(0) - 3
+    shape = tuple(cells_xy.max(0) - lo + 4)
+    pieces, rest = [], g
+    for b in np.unique(bins):
+        slab = up_pts[bins == b]
+        foot = _footprint(np.floor(local[slab, :2] / voxel).astype(int), lo, shape)
+        if foot.sum() * voxel ** 2 < cfg.min_support_m2:
+            continue
+        core = ndimage.binary_erosion(foot, np.ones((3, 3), bool), iterations=2)
+        zs = (b + 1) * voxel
+        above = rest[local[rest, 2] > zs + voxel]
+        if len(above) == 0:
+            continue
+        comp = _components(np.floor(local[above] / voxel).astype(np.int64))
+        taken = []
+        for k in range(comp.max() + 1):
+            c = above[comp == k]
+            if local[c, 2].max() - zs > cfg.max_object_h:
+                continue
+            xy = np.unique(np.floor(local[c, :2] / voxel).astype(int) - lo, axis=0)
+            xy = xy[np.all((xy >= 0) & (xy < shape), axis=1)]
+            inside = foot[tuple(xy.T)].mean() if len(xy) else 0.0
+            if inside >= cfg.inside_fraction and core[tuple(xy.T)].mean() > 0.5:  # inside, off the edge
+                c = np.concatenate([c, _base(c, rest, local, facing_up, zs, voxel)])
+                pieces.append(c)
+                taken.append(c)
+        if taken:
+            rest = np.setdiff1d(rest, np.concatenate(taken))
+    return [rest] + pieces
+
+
+def _base(piece: np.ndarray, rest: np.ndarray, local: np.ndarray, facing_up: np.ndarray, zs: float,
+          voxel: float) -> np.ndarray:
+    """Points of ``rest`` forming the bottom of ``piece`` (its sides in the slab's height band,
+    not the up-facing support itself) under the piece's footprint grown by one voxel."""
+    band = rest[(local[rest, 2] > zs - 2 * voxel) & (local[rest, 2] <= zs + voxel) & ~facing_up[rest]]
+    if len(band) == 0:
+        return band
+    cells = {tuple(c) for c in np.floor(local[piece, :2] / voxel).astype(int)}
+    grown = {(x + dx, y + dy) for x, y in cells for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+    bc = np.floor(local[band, :2] / voxel).astype(int)
+    return band[np.fromiter(((x, y) in grown for x, y in bc), bool, len(bc))]
+
+
+def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:
+    """Class id of one thing from its points in the floor frame (M,3) (see rule 5)."""
+    z = local[:, 2]
+    bottom, top = np.percentile(z, 1), np.percentile(z, 99.5)
+    xy = local[:, :2] - local[:, :2].mean(0)
+    ev, vec = np.linalg.eigh(np.cov(xy.T) + 1e-12 * np.eye(2))
+    proj = xy @ vec
+    ext = np.percentile(proj, 99, axis=0) - np.percentile(proj, 1, axis=0)
+    short, long = float(min(ext)), float(max(ext))
+    if bottom > 0.3:
+        return OBJECT
+    if top > 1.3:
+        return LAMP if long < 0.6 else SHELF
+    if top < 0.35:
+        return OBJECT
+    top_up = local[facing_up & (z > top - 2 * voxel)]
+    cover = len({tuple(c) for c in np.floor(top_up[:, :2] / voxel).astype(int)}) * voxel ** 2 / max(short * long, 1e-6)
+    if cover > 0.5:
+        return TABLE
+    if long >= 1.3:
+        return SOFA
+    return CHAIR

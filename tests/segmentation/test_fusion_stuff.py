@@ -1,0 +1,48 @@
+"""TSDF fusion of a known plane, the voxel-size rule, and gravity refined by the dominant plane."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cloudstudio.io.cameras import Intrinsics
+from cloudstudio.segmentation.fusion import FusionConfig, SurfaceCloud, fuse, voxel_for_extent
+from cloudstudio.segmentation.stuff import estimate_gravity
+
+
+class PlaneSource:
+    """Two cameras at the origin region looking +z at a wall z = 2 (depth 2 everywhere)."""
+
+    def views(self):
+        intr = Intrinsics(80, 60, 60.0, 60.0, 40.0, 30.0)
+        for dx in (0.0, 0.1):
+            c2w = np.eye(4)
+            c2w[0, 3] = dx
+            yield np.full((60, 80, 3), 128, np.uint8), np.full((60, 80), 2.0, np.float32), intr, c2w
+
+
+def test_fused_plane_lies_at_its_depth_with_normals_to_the_camera() -> None:
+    cloud = fuse(PlaneSource(), FusionConfig(voxel=0.02))
+    assert len(cloud) > 1000
+    # the wall is at z = 2; the TSDF zero crossing is interpolated, well within half a voxel
+    assert np.abs(cloud.points[:, 2] - 2.0).max() < 0.01
+    assert np.mean(cloud.normals[:, 2] < -0.95) > 0.95  # into free space, towards the cameras
+    np.testing.assert_allclose(cloud.colors.mean(0), 128 / 255, atol=0.01)
+
+
+def test_voxel_follows_extent() -> None:
+    assert voxel_for_extent(5.0) == pytest.approx(0.025)  # 5 m / 200
+    assert voxel_for_extent(0.1) == 0.01 and voxel_for_extent(100.0) == 0.08  # clamped
+
+
+def test_gravity_refined_by_dominant_plane() -> None:
+    # cameras tilted by 10 deg about x (their -y axes lean), floor exactly z = 0 (normal +z)
+    a = np.radians(10)
+    R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    c2w = np.eye(4)
+    c2w[:3, :3] = R @ np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])  # level camera looking +y, tilted
+    floor = (np.array([0.0, 0.0, 1.0]), 0.0, np.arange(100))
+    cloud = SurfaceCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), 0.02)
+    cam_up = estimate_gravity(cloud, c2w[None], [])
+    assert np.degrees(np.arccos(cam_up @ [0, 0, 1])) == pytest.approx(10, abs=1e-6)
+    np.testing.assert_allclose(estimate_gravity(cloud, c2w[None], [floor]), [0, 0, 1])
