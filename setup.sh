@@ -5,8 +5,10 @@ set -euo pipefail
 cd "$(dirname "$0")"
 SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
 need=()
-# g++ builds the hash-grid kernel (nerf/csrc) on first use; the rest is for rendering and Open3D.
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglu1-mesa libusb-1.0-0 libgomp1 xvfb g++; do
+# g++ builds the hash-grid kernel (nerf/csrc) on first use; iproute2, iptables, coturn,
+# util-linux and procps run the session tests' NAT lab; the rest is for rendering and Open3D.
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglu1-mesa libusb-1.0-0 libgomp1 xvfb g++ \
+           iproute2 iptables coturn util-linux procps; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then

@@ -197,7 +197,7 @@ def add_bench_parser(bsub) -> None:
     b = bsub.add_parser("session", help="session join time, pose latency, scene rate, rejoin")
     b.add_argument("--viewers", type=int, default=3, help="number of viewers (default 3)")
     b.add_argument("--nat", choices=("cone", "symmetric"),
-                   help="through the NAT lab (needs root; not built yet)")
+                   help="through the NAT lab built in network namespaces (needs root, iptables, coturn)")
     b.add_argument("--json", help="write the figures to this JSON file")
     b.add_argument("--seconds", type=float, default=10.0,
                    help="pose streaming time measured (default 10)")

@@ -26,9 +26,9 @@ event on stdout and commands on stdin. Latency is measured across processes with
 time.monotonic (CLOCK_MONOTONIC is one clock for the whole kernel; network namespaces do not
 change it).
 
-Needs root, iproute2 (``ip``, ``ss``), iptables, coturn (``turnserver``) and util-linux
-(``setpriv``); ``unavailable()`` says which is missing. Thread affinity: the driver (NatLab,
-Role) is synchronous, one thread plus a reader thread per role process.
+Needs root, iproute2 (``ip``, ``ss``), iptables, coturn (``turnserver``), util-linux
+(``setpriv``) and procps (``sysctl``); ``unavailable()`` says which is missing. Thread
+affinity: the driver (NatLab, Role) is synchronous, one thread plus a reader thread per role.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def unavailable() -> str | None:
     if os.geteuid() != 0:
         return "the NAT lab needs root (network namespaces, iptables)"
     for tool, pkg in (("ip", "iproute2"), ("iptables", "iptables"), ("turnserver", "coturn"),
-                      ("setpriv", "util-linux")):
+                      ("setpriv", "util-linux"), ("sysctl", "procps")):
         if shutil.which(tool) is None:
             return f"the NAT lab needs `{tool}` (apt-get install {pkg})"
     probe = f"csnlprobe{secrets.token_hex(3)}"
