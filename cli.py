@@ -181,6 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from cloudstudio.bench.hashgrid import add_parser as add_hashgrid_bench
     add_hashgrid_bench(bsub)
+    from cloudstudio.segmentation.cli_commands import add_bench_parser as add_panoptic_bench
+    from cloudstudio.segmentation.cli_commands import add_parsers as add_segment
+    add_segment(sub)
+    add_panoptic_bench(bsub)
     from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers as add_session
     add_session(sub)
     add_bench_parser(bsub)
@@ -189,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `cloudstudio` console script; returns the exit status."""
+    import os
+    # Idle OpenMP threads must sleep, not spin: spinning made Open3D's TSDF integration ~130x
+    # slower on a loaded 2-core machine (measured in segmentation). Set before torch/open3d load.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from cloudstudio.io.errors import UserError
     parser = build_parser()
     args = parser.parse_args(argv)
