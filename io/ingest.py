@@ -113,6 +113,7 @@ def _run_stages(project, info, capture_config, sfm_config, progress, cancel) -> 
         res = run_sfm(cap.frames, project.sfm_dir, sfm_config, kind=info.kind, progress=progress,
                       cancel=cancel)
         rec.update(registered=res.registered, total=res.total, models=res.n_models,
+                   loop_pairs=res.loop_pairs,
                    reprojection_error_px=round(res.reprojection_error, 4), points=len(res.points),
                    seconds_by_step={k: round(v, 2) for k, v in res.seconds.items()})
     with project.stage("scene") as rec:

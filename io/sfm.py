@@ -52,7 +52,10 @@ class SfMConfig:
     max_image_side: int = 1280        # SIFT runs on frames downscaled to this longest side (px)
     max_features: int = 4096          # per image, at most ...
     pixels_per_feature: int = 150     # ... and one per this many pixels (640x480 -> 2048)
-    sift_first_octave: int = -1       # -1 upsamples 2x first (COLMAP's default); 0 is ~3.5x faster
+    # -1 upsamples 2x before SIFT (COLMAP's default), 0 does not: on the demo room 0 halved the
+    # CPU time of SfM (139 -> 69 s) at 0.012 -> 0.018 deg median rotation error. None: video 0
+    # (many frames), photos -1 (few frames, accuracy first).
+    sift_first_octave: int | None = None
     matching: str = "auto"            # auto | sequential | exhaustive
     exhaustive_max_images: int = 120  # auto: exhaustive up to this many photos
     overlap: int = 10                 # sequential neighbours matched per frame
@@ -92,6 +95,7 @@ class SfMResult:
     seconds: dict[str, float] = field(default_factory=dict)
     model_dir: Path | None = None
     n_models: int = 1
+    loop_pairs: int = 0  # loop-closure pairs matched in the second pass
 
     @property
     def registered(self) -> int:
@@ -130,7 +134,8 @@ def extract(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
     with Image.open(frames[0]) as im:
         scale = min(1.0, config.max_image_side / max(im.size))
         area = im.size[0] * im.size[1] * scale * scale  # pixels SIFT actually sees
-    eo.sift.first_octave = config.sift_first_octave
+    octave = config.sift_first_octave
+    eo.sift.first_octave = (0 if kind == "video" else -1) if octave is None else octave
     eo.sift.max_num_features = int(min(config.max_features, max(1024, area / config.pixels_per_feature)))
     done = 0
     for group in _size_groups(frames):
@@ -361,7 +366,7 @@ def _close_loops(db, frames, work_dir, config, kind, rec, n_models, seconds, sta
     first = result_from_reconstruction(rec, frames)
     order = {p.name: i for i, p in enumerate(frames)}
     pairs = loop_pairs(first.c2w, [order[n] for n in first.names], first.points, config)
-    seconds["loop_pairs"] = float(len(pairs))
+    seconds["_loop_pairs"] = len(pairs)  # a count, moved out of the timings by run_sfm
     if not pairs:
         return rec, n_models
     t0 = time.perf_counter()
@@ -441,6 +446,7 @@ def run_sfm(frames: Sequence[Path], work_dir: Path, config: SfMConfig | None = N
             f"scene ({result.registered} of {len(frames)} frames), too little to measure depth.",
             "Walk sideways while filming (step around the room, not just turn), about 1 m between "
             "the first and last view of each wall.")
+    result.loop_pairs = int(seconds.pop("_loop_pairs", 0))
     result.seconds, result.model_dir, result.n_models = seconds, final, n_models
     _log.info("sfm: %d/%d registered, %d points, %.3f px, %s", result.registered, result.total,
               len(result.points), result.reprojection_error, seconds)
