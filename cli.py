@@ -177,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--work", default=None, help="keep working files here (default: a temp folder)")
     b.add_argument("--max-side", type=int, default=None, help="working resolution (default: ingest's)")
     b.add_argument("--sfm-side", type=int, default=None, help="SIFT resolution (default: ingest's)")
+    b.add_argument("--first-octave", type=int, choices=(-1, 0), default=None,
+                   help="SIFT first octave: -1 upsamples 2x first (default: 0 for video, -1 for photos)")
     p.set_defaults(func=_cmd_bench)
 
     from cloudstudio.bench.hashgrid import add_parser as add_hashgrid_bench
