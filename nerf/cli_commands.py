@@ -149,8 +149,10 @@ def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
         import statistics
         per_step, cpu = statistics.median(timed), statistics.median(trainer.step_cpu_seconds[4:])
         record.update(seconds_per_step=round(per_step, 4), cpu_seconds_per_step=round(cpu, 4))
-        print(f"Speed: median {per_step:.3f} s/step ({cpu:.3f} CPU-s/step, {torch_threads()} threads) over steps "
-              f"5-{len(trainer.step_seconds)} of this session "
+        mean = statistics.fmean(timed)
+        record["mean_seconds_per_step"] = round(mean, 4)
+        print(f"Speed: median {per_step:.3f} s/step (mean {mean:.3f}; {cpu:.3f} CPU-s/step, {torch_threads()} "
+              f"threads) over steps 5-{len(trainer.step_seconds)} of this session "
               f"({trainer.cfg.model.train_num_rays_per_batch / per_step:.0f} rays/s, device {trainer.device})")
     if final_eval and trainer.eval_data is not None:
         scores = evaluate_views(trainer.model, trainer.eval_data)

@@ -25,7 +25,10 @@ def contract(x: torch.Tensor, order: float = math.inf) -> torch.Tensor:
     """Contract positions ``x`` (..., 3) into the radius-2 ball of the ``order`` norm."""
     if x.shape[-1] != 3:
         raise ValueError(f"contract expects (..., 3) positions, got {tuple(x.shape)}")
-    mag = torch.linalg.vector_norm(x, ord=order, dim=-1, keepdim=True)
+    if order == float("inf"):  # same values; vector_norm(ord=inf) took ~19 % of a nerfacto step
+        mag = x.abs().amax(dim=-1, keepdim=True)
+    else:
+        mag = torch.linalg.vector_norm(x, ord=order, dim=-1, keepdim=True)
     safe = torch.clamp(mag, min=1.0)  # the outer branch is only used where mag >= 1
     outer = (2.0 - 1.0 / safe) * (x / safe)
     return torch.where(mag <= 1.0, x, outer)
