@@ -179,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sfm-side", type=int, default=None, help="SIFT resolution (default: ingest's)")
     b.add_argument("--first-octave", type=int, choices=(-1, 0), default=None,
                    help="SIFT first octave: -1 upsamples 2x first (default: 0 for video, -1 for photos)")
+    b.add_argument("--refine-pp", choices=("yes", "no"), default=None,
+                   help="refine the principal point in bundle adjustment (default: photos yes, video no)")
     p.set_defaults(func=_cmd_bench)
 
     from cloudstudio.bench.hashgrid import add_parser as add_hashgrid_bench

@@ -170,7 +170,8 @@ def segment_errors(est: np.ndarray, ref: np.ndarray, segments: list[np.ndarray])
 
 
 def run_scene(name: str, data: Path, work: Path, max_side: int | None = None,
-              sfm_side: int | None = None, first_octave: int | None = None) -> dict:
+              sfm_side: int | None = None, first_octave: int | None = None,
+              refine_pp: bool | None = None) -> dict:
     """Run one scene; returns the JSON record. max_side / sfm_side override the working and
     SIFT resolutions (for speed-against-error tables)."""
     from cloudstudio.io.errors import UserError
@@ -198,13 +199,14 @@ def run_scene(name: str, data: Path, work: Path, max_side: int | None = None,
         from cloudstudio.io.capture import CaptureConfig
         base = ingest_kw.get("capture_config") or CaptureConfig()
         ingest_kw["capture_config"] = CaptureConfig.from_dict({**base.to_dict(), "max_side": max_side})
-    if sfm_side or first_octave is not None:
+    if sfm_side or first_octave is not None or refine_pp is not None:
         from cloudstudio.io.sfm import SfMConfig
-        sfm = SfMConfig(sift_first_octave=first_octave)
+        sfm = SfMConfig(sift_first_octave=first_octave, refine_principal_point=refine_pp)
         if sfm_side:
             sfm.max_image_side = sfm_side
         ingest_kw["sfm_config"] = sfm
-    record["settings"] = {"max_side": max_side, "sfm_side": sfm_side, "first_octave": first_octave}
+    record["settings"] = {"max_side": max_side, "sfm_side": sfm_side, "first_octave": first_octave,
+                          "refine_principal_point": refine_pp}
     try:
         summary, seconds, frames, scene = _ingest(source, work / f"{name}-project", **ingest_kw)
     except UserError as exc:
@@ -246,7 +248,8 @@ def main(args) -> int:
     work.mkdir(parents=True, exist_ok=True)
     try:
         rec = run_scene(args.scene, data, work, getattr(args, "max_side", None), getattr(args, "sfm_side", None),
-                        getattr(args, "first_octave", None))
+                        getattr(args, "first_octave", None),
+                        {"yes": True, "no": False}.get(getattr(args, "refine_pp", None)))
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)

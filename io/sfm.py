@@ -16,7 +16,8 @@ turns its silent failures into clear messages:
   several sides, into a trajectory with three 10-unit jumps — appearance alone proposes false
   loops there, poses do not. Small photo sets -> exhaustive;
 - mapping: incremental, largest model kept; the principal point is refined for photo sets
-  (measured: Strecha fountain-P11 rotation error 0.49 deg -> 0.06 deg) but not for video, whose
+  (`cloudstudio bench sfm --scene fountain-P11 [--refine-pp no]`: median rotation error 0.12 deg
+  refined, 0.46 deg fixed at the image centre) but not for video, whose
   forward motion makes it poorly constrained.
 
 pycolmap returns an empty result instead of raising when nothing registers: `diagnose()` reads
