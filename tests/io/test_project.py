@@ -118,3 +118,10 @@ def test_read_only_folder_is_detected(tmp_path: Path) -> None:
             check_writable_parent(ro / "project")
     finally:
         ro.chmod(0o755)
+
+
+def test_atomic_files_get_ordinary_permissions(tmp_path: Path) -> None:
+    from cloudstudio.io import atomic
+    atomic_write_json(tmp_path / "x.json", {"a": 1})
+    # 0666 minus the process umask (022 -> 0644), not mkstemp's private 0600
+    assert (tmp_path / "x.json").stat().st_mode & 0o777 == 0o666 & ~atomic._UMASK
