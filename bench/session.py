@@ -14,8 +14,9 @@ Broadcast) to ShowPose at each viewer, over all viewers, while the host streams 
 viewers hold it in their cache, as on a rejoin); rejoin_seconds = one viewer's link cut (both
 directions, no close sent) to its next mirrored pose; lost_control_messages = epochs of a
 control churn (host hands control to each viewer and back, during streaming) that some viewer
-never saw as LeaderChanged. Extra figures (host CPU of the process, poses shown / sent) are
-printed, not written.
+never saw as LeaderChanged. Extra keys: pose_latency_ms_max and poses_over_100ms (the soak's
+"no pose older than 100 ms when shown"), poses_shown_per_sent, stream_seconds and the process's
+CPU (host + viewers: they share the process).
 
 --nat cone|symmetric runs the same figures through the network-namespace NAT lab
 (editor/session/natlab.py; needs root, iproute2, iptables, coturn): the host behind a cone NAT,
@@ -173,7 +174,12 @@ async def run_bench(n_viewers: int, seconds: float, scene_mb: float, work: Path)
             "pose_latency_ms_p50": round(_percentile(lat, 50), 3),
             "pose_latency_ms_p99": round(_percentile(lat, 99), 3),
             "scene_mb_per_s": round(mb_s, 3), "rejoin_seconds": round(rejoin, 3),
-            "lost_control_messages": lost}
+            "lost_control_messages": lost,
+            # extras: the soak's "no pose older than 100 ms when shown" and the host's load
+            "pose_latency_ms_max": round(max(lat), 3) if lat else None,
+            "poses_over_100ms": int(sum(1 for ms in lat if ms > 100.0)),
+            "poses_shown_per_sent": round(delivered, 5), "stream_seconds": seconds,
+            "process_cpu_percent_of_one_core": round(100 * cpu, 1)}
 
 
 def run_nat_bench(nat: str, n_viewers: int, seconds: float, scene_mb: float, work: Path) -> dict:
