@@ -25,7 +25,7 @@ the lab's wan bridge, each side in its own process (`ip netns exec`); latency is
 viewer ShowPose on the kernel's one CLOCK_MONOTONIC, over the poses shown during the `--seconds`
 window. No link delay is added. Viewers 2.. use the first viewer's scene cache (as the loopback
 run does), so scene_mb_per_s is the first viewer's and the others' joins are ICE + handshake.
-The roles apply natlab.prefer_direct_pairs (relay checks wait up to 1 s for direct ones, and
+The transport applies ice_policy.prefer_direct_pairs (relay checks wait up to 1 s for direct ones, and
 a peer's check restarts ours); the ICE pair each viewer used is printed, not written.
 """
 

@@ -53,6 +53,8 @@ class TransportConfig:
     host_addresses: tuple[str, ...] | None = None  # None: aioice's own choice of interfaces
     relay_only: bool = False  # force TURN (tests of the relay path)
     open_timeout_s: float = 8.0
+    # relay pairs wait this long while direct ones are pending (ice_policy; 0: aioice as it is)
+    relay_grace_s: float = 1.0
 
 
 _PATCHED: list[tuple[str, ...]] = []
@@ -120,6 +122,9 @@ class PeerLink:
                  on_lost: Callable[[], None]) -> None:
         from aiortc import RTCPeerConnection
         _cap_dtls_at_1_2()
+        if not config.relay_only:
+            from cloudstudio.editor.session.ice_policy import prefer_direct_pairs
+            prefer_direct_pairs(config.relay_grace_s)
         if config.host_addresses is not None:
             restrict_host_addresses(config.host_addresses)
         self.config = config

@@ -234,9 +234,10 @@ def test_bench_session_writes_the_keys(tmp_path: Path) -> None:
                               "--scene-mb", "0.5", "--json", str(out)])
     assert args.func(args) == 0
     rec = json.loads(out.read_text())
-    assert list(rec) == ["viewers", "join_seconds", "pose_latency_ms_p50",
-                         "pose_latency_ms_p99", "scene_mb_per_s", "rejoin_seconds",
-                         "lost_control_messages"]
+    assert list(rec)[:7] == ["viewers", "join_seconds", "pose_latency_ms_p50",
+                             "pose_latency_ms_p99", "scene_mb_per_s", "rejoin_seconds",
+                             "lost_control_messages"]  # the keys scripted checks read come first
+    assert rec["poses_over_100ms"] == 0 and rec["pose_latency_ms_max"] >= rec["pose_latency_ms_p99"]
     assert rec["viewers"] == 2 and rec["lost_control_messages"] == 0
     assert 0 < rec["pose_latency_ms_p50"] <= rec["pose_latency_ms_p99"] < 100  # loose: shared CPU
     assert 0 < rec["join_seconds"] < 10 and 0 < rec["rejoin_seconds"] < 10
