@@ -280,13 +280,19 @@ class PoseFilter:
     def reset(self, epoch: int) -> None:
         self.epoch, self.last_seq = epoch, None
 
-    def check(self, pose: Pose, session_now_ms: float | None) -> str | None:
-        """None if `pose` should be shown (and remember it as the last shown), else why not."""
+    def check(self, pose: Pose, session_now_ms: float | None, margin_ms: float = 0.0) -> str | None:
+        """None if `pose` should be shown (and remember it as the last shown), else why not.
+
+        margin_ms: how wrong `session_now_ms` may be (ClockEstimate.uncertainty_ms); the age limit
+        shrinks by it so that no pose older than max_age_ms is shown even with that error
+        (measured: without it, 12 of 1.15 M poses were shown at 100-101 ms in a 10-minute
+        32-viewer soak).
+        """
         if pose.epoch != self.epoch:
             return f"pose of epoch {pose.epoch}, control is at epoch {self.epoch}"
         if self.last_seq is not None and not seq_newer(pose.seq, self.last_seq):
             return f"pose seq {pose.seq} is not newer than {self.last_seq}"
-        if session_now_ms is not None and session_now_ms - pose.t_ms > self.max_age_ms:
+        if session_now_ms is not None and session_now_ms - pose.t_ms > self.max_age_ms - margin_ms:
             return f"pose is {session_now_ms - pose.t_ms:.0f} ms old"
         self.last_seq = pose.seq
         return None
@@ -315,6 +321,12 @@ class ClockEstimate:
     @property
     def offset_ms(self) -> float | None:
         return min(self.samples)[1] if self.samples else None
+
+    @property
+    def uncertainty_ms(self) -> float:
+        """Bound on the offset's error: half the trusted round trip (the midpoint rule's worst
+        case) plus 1 ms for the whole-millisecond timestamps; 0 while there is no sample."""
+        return min(self.samples)[0] / 2 + 1.0 if self.samples else 0.0
 
     def to_session(self, local_ms: int) -> float | None:
         off = self.offset_ms

@@ -295,7 +295,8 @@ class ViewerMachine(MachineBase):
 
     # ---------------------------------------------------------------- poses and control
     def _accept(self, pose: Pose) -> bool:
-        reason = self.filter.check(pose, self.session_clock.to_session(self.clock()))
+        reason = self.filter.check(pose, self.session_clock.to_session(self.clock()),
+                                   self.session_clock.uncertainty_ms)
         if reason:
             self._emit(Ignored(reason))
             return False

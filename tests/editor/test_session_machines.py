@@ -586,6 +586,7 @@ def test_clock_estimate_trusts_the_fastest_round_trip():
     assert est.add(0, 5020, 40)  # rtt 40: offset 5020 - 20 = 5000
     assert est.add(100, 5108, 110)  # rtt 10: offset 5108 - 105 = 5003
     assert est.offset_ms == 5003 and est.to_session(200) == 5203
+    assert est.uncertainty_ms == 6.0  # trusted rtt 10 / 2 + 1 ms of timestamp rounding
     assert not est.add(100, 0, 90)  # negative round trip: not ours
 
 
@@ -600,9 +601,12 @@ def test_viewer_shows_only_newer_and_recent_poses():
         Ignored("pose seq 9 is not newer than 10")]  # arrived after a newer one
     assert viewer.handle(Received("c1", cam(seq=11, t_ms=4999, epoch=1))) == [
         Ignored("pose is 101 ms old")]  # 5100 - 4999
-    q = cam(seq=12, t_ms=5000, epoch=1)  # exactly 100 ms old
+    # the clock is known to +-6 ms (rtt 10 / 2 + 1), so the limit is 100 - 6 = 94 ms
+    assert viewer.handle(Received("c1", cam(seq=12, t_ms=5005, epoch=1))) == [
+        Ignored("pose is 95 ms old")]
+    q = cam(seq=13, t_ms=5006, epoch=1)  # 94 ms old: shown
     assert viewer.handle(Received("c1", q)) == [ShowPose(q)]
-    assert viewer.handle(Received("c1", cam(seq=13, t_ms=5099, epoch=2))) == [
+    assert viewer.handle(Received("c1", cam(seq=14, t_ms=5099, epoch=2))) == [
         Ignored("pose of epoch 2, control is at epoch 1")]
 
 
