@@ -185,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from cloudstudio.bench.hashgrid import add_parser as add_hashgrid_bench
     add_hashgrid_bench(bsub)
+    from cloudstudio.bench.nerf import add_parser as add_nerf_bench
+    add_nerf_bench(bsub)
     from cloudstudio.nerf.cli_commands import add_parsers as add_nerf
     add_nerf(sub)
     from cloudstudio.segmentation.cli_commands import add_bench_parser as add_panoptic_bench
