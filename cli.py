@@ -70,15 +70,54 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from cloudstudio.io.demo import run_demo
+    from cloudstudio.editor.workflow import print_result, run_demo_flow
     bars = StageBars(not args.quiet)
+    train_bar = _TrainBar(args.minutes, not args.quiet)
     try:
-        summary = run_demo(Path(args.out), progress=bars)
+        result = run_demo_flow(Path(args.out), minutes=args.minutes, rebuild=args.rebuild,
+                               exports=not args.no_export, progress=bars, on_train_progress=train_bar)
     finally:
         bars.close()
-    print("\n".join(summary.lines()))
-    print(f"\nThe demo project is ready: {summary.project}")
-    return 0
+        train_bar.close()
+    print_result(result)
+    if args.no_gui:
+        return 0
+    return _open_editor(result.project, args.lang)
+
+
+class _TrainBar:
+    """tqdm bar over the training-time budget, fed with nerf.trainer.Progress (main thread)."""
+
+    def __init__(self, minutes: float, enabled: bool) -> None:
+        self.total, self.enabled, self.bar = max(1, round(minutes * 60)), enabled, None
+
+    def __call__(self, p) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+            self.bar = tqdm(total=self.total, desc="Training the field", unit="s", file=sys.stderr,
+                            dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.0f}/{total} s [{postfix}]")
+        self.bar.n = min(self.total, round(p.seconds))
+        post = {"step": p.step, "psnr": f"{p.psnr:.1f}"}
+        if p.eval_psnr is not None:
+            post["held-out"] = f"{p.eval_psnr:.1f} dB"
+        self.bar.set_postfix(post, refresh=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _open_editor(project: Path | None, lang: str = "en") -> int:
+    """Open the editor window, or explain why it cannot open (no display / no GUI)."""
+    import os
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        print("No display was found, so the editor window was not opened. On a desktop run "
+              "`cloudstudio edit" + (f" {project}" if project else "") + "`.", file=sys.stderr)
+        return 0
+    from cloudstudio.editor.ui.app import run_editor
+    return run_editor(project, lang=lang)
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -155,8 +194,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("transforms", "colmap"), default="transforms")
     p.set_defaults(func=_cmd_cameras)
 
-    p = sub.add_parser("demo", help="build the built-in demo room and ingest it (no input needed)")
+    p = sub.add_parser("demo", help="the built-in demo room: cameras, a trained field, exports (no input needed)",
+                       description="Render the built-in demo room, find its cameras from the video, train the "
+                       "radiance field (cpu-fast) for a few minutes, export a point cloud and a mesh, and open "
+                       "the editor on it. A second run reuses what the first one made.")
     p.add_argument("--out", default="cloudstudio-demo", help="folder for the demo (default ./cloudstudio-demo)")
+    p.add_argument("--minutes", type=float, default=3.0,
+                   help="total training time in minutes (default 3; 0 = cameras only); a second run "
+                   "reuses the model and trains only up to that total")
+    p.add_argument("--rebuild", action="store_true", help="render and ingest the demo room again")
+    p.add_argument("--no-export", action="store_true", help="skip the point cloud and mesh exports")
+    p.add_argument("--lang", choices=("en", "es"), default="en", help="editor language (default en)")
     p.add_argument("--no-gui", action="store_true", help="never open a window")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)
@@ -209,7 +257,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
-    if func is None:
+    if func is None:  # bare `cloudstudio`: the editor on a desktop, the help text in a terminal
+        if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+            return _open_editor(None)
         parser.print_help()
         return 0
     try:

@@ -1,0 +1,121 @@
+"""The whole flow on one project, as plain functions: capture -> cameras -> field -> labels -> exports.
+
+The CLI's `cloudstudio demo` and the editor's jobs both call these, so the two cannot drift apart.
+Each stage is resumable and skips work that is already done: ``train_project`` continues the
+project's checkpoint up to the time budget, ``ensure_demo_project`` keeps an ingested demo project
+instead of re-running SfM. Nothing here touches a GUI.
+
+Progress: ``progress(stage, done, total)`` with stage one of "render", "capture", "features",
+"matching", "mapping" (ingest's own stages), "train" (done = seconds trained, total = the budget in
+seconds), "export:<what>" (views rendered). Thread affinity: every function runs on the caller's
+thread (a worker in the editor); ``control`` (nerf.trainer.TrainControl) may be poked from any
+thread to pause, resume or cancel training.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+Progress = Callable[[str, int, int], None]
+
+DEMO_MINUTES = 3.0  # long enough for a recognisable room with cpu-fast on a 2-core laptop
+
+
+@dataclass
+class FlowResult:
+    """What a pipeline run produced (for the CLI summary and the editor's status line)."""
+
+    project: Path
+    lines: list[str] = field(default_factory=list)
+    exports: list[Path] = field(default_factory=list)
+    train_record: dict = field(default_factory=dict)
+
+
+def ensure_demo_project(out: Path, rebuild: bool = False, progress: Progress | None = None):
+    """The demo project under ``out`` (rendered + ingested once; reused after that unless ``rebuild``).
+
+    Returns (project folder, ingest summary lines)."""
+    from cloudstudio.io.demo import run_demo
+    project = Path(out).expanduser() / "demo-project"
+    if not rebuild and (project / "project.json").is_file() and (project / "sfm" / "scene.json").is_file():
+        return project, [f"Reusing the demo project in {project} (--rebuild makes it again)"]
+    summary = run_demo(Path(out), progress=progress)
+    return summary.project, summary.lines()
+
+
+def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None = DEMO_MINUTES,
+                  control=None, on_progress: Callable | None = None, early_stop: bool = True) -> dict:
+    """Train (or resume) PROJECT/model; returns the record stored in project.json's stages["train"].
+
+    A model already trained with another preset is resumed with its own preset (its config wins),
+    so re-running the demo never throws a model away. ``on_progress(nerf.trainer.Progress)`` runs on
+    this thread after every step."""
+    from cloudstudio.io.project import PROJECT_FILE, Project
+    from cloudstudio.nerf import checkpoint as ckpt
+    from cloudstudio.nerf.cli_commands import build_trainer
+    from cloudstudio.nerf.trainer import TrainConfig
+
+    project = Path(project)
+    model_dir = project / "model"
+    if ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
+        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"),
+                                    str(model_dir / ckpt.CONFIG_NAME))
+    else:
+        cfg = TrainConfig.for_preset(preset)
+    cfg.minutes, cfg.early_stop = minutes, early_stop
+    trainer = build_trainer(project, cfg, control)
+    trainer.resume()
+    proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None
+    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
+    try:
+        with stage as record:
+            summary = trainer.run(on_progress)
+            record.update({"reason": summary.reason.value, "steps": summary.steps,
+                           "train_seconds": round(summary.seconds, 1), "eval_psnr": summary.eval_psnr,
+                           "preset": cfg.preset})
+            return dict(record)
+    finally:
+        if proj is not None:
+            proj.close_log()
+
+
+def export_project(project: Path, what: str, fmt: str, progress: Progress | None = None) -> Path:
+    """PROJECT/exports/scene-<what>.<fmt> from the trained field (nerf.export)."""
+    from cloudstudio.nerf.export import export_scene
+    cb = (lambda d, t: progress(f"export:{what}", d, t)) if progress else None
+    return export_scene(Path(project), what, fmt, None, progress=cb)
+
+
+def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = False, exports: bool = True,
+                  progress: Progress | None = None, control=None, on_train_progress: Callable | None = None
+                  ) -> FlowResult:
+    """Demo room -> cameras -> cpu-fast field for ``minutes`` -> point cloud and mesh exports."""
+    project, lines = ensure_demo_project(out, rebuild, progress)
+    result = FlowResult(project, list(lines))
+    if minutes > 0:
+        rec = train_project(project, "cpu-fast", minutes, control, on_train_progress)
+        result.train_record = rec
+        psnr = "n/a" if rec.get("eval_psnr") is None else f"{rec['eval_psnr']:.2f} dB"
+        result.lines.append(f"Trained:            {rec['steps']} steps, {rec['train_seconds'] / 60:.1f} min "
+                            f"({rec['preset']}), held-out PSNR {psnr}")
+    if exports and minutes > 0:
+        for what, fmt in (("pointcloud", "ply"), ("mesh", "ply")):
+            path = export_project(project, what, fmt, progress)
+            result.exports.append(path)
+            result.lines.append(f"Exported {what + ':':<11} {path}")
+    return result
+
+
+def print_result(result: FlowResult) -> None:
+    print("\n".join(result.lines))
+    print(f"\nThe demo project is ready: {result.project}", file=sys.stdout)
+
+
+def summary_json(result: FlowResult) -> str:
+    return json.dumps({"project": str(result.project), "exports": [str(p) for p in result.exports],
+                       "train": result.train_record}, indent=2)

@@ -1,0 +1,57 @@
+"""editor.workflow: the demo project is reused, training resumes a model with its own config."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from cloudstudio.editor import workflow
+from cloudstudio.nerf import checkpoint as ckpt
+from cloudstudio.nerf.config import HashGridConfig, ProposalNetConfig
+from cloudstudio.nerf.trainer import TrainConfig
+
+
+def _tiny(max_steps: int) -> TrainConfig:
+    cfg = TrainConfig.for_preset("cpu-fast", device="cpu", max_steps=max_steps)
+    m = cfg.model
+    m.field.grid = HashGridConfig(num_levels=4, log2_hashmap_size=10, base_res=8, max_res=64)
+    m.field.hidden_dim = m.field.hidden_dim_color = 16
+    m.field.appearance_embed_dim = 4
+    m.proposal_nets = (ProposalNetConfig(num_levels=2, log2_hashmap_size=8, max_res=16, hidden_dim=8),
+                       ProposalNetConfig(num_levels=2, log2_hashmap_size=8, max_res=32, hidden_dim=8))
+    m.sampler.num_proposal_samples_per_ray = (16, 8)
+    m.sampler.num_nerf_samples_per_ray = 8
+    m.train_num_rays_per_batch = 128
+    m.steps_per_eval_batch = 0
+    m.steps_per_save = 0
+    cfg.eval_rays = 128
+    return cfg
+
+
+def test_an_ingested_demo_project_is_reused(tmp_path: Path, monkeypatch) -> None:
+    project = tmp_path / "demo-project"
+    (project / "sfm").mkdir(parents=True)
+    (project / "project.json").write_text("{}")
+    (project / "sfm" / "scene.json").write_text("{}")
+
+    def fail(*args, **kwargs):
+        raise AssertionError("the demo was rebuilt although a complete project exists")
+    monkeypatch.setattr("cloudstudio.io.demo.run_demo", fail)
+    got, lines = workflow.ensure_demo_project(tmp_path)
+    assert got == project and "Reusing" in lines[0]
+    with pytest.raises(AssertionError):  # --rebuild does rebuild
+        workflow.ensure_demo_project(tmp_path, rebuild=True)
+
+
+def test_train_project_resumes_with_the_models_own_config(tmp_path: Path) -> None:
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from cloudstudio.io.synthetic import write_scene
+    from cloudstudio.nerf.cli_commands import build_trainer
+    root = write_scene(tmp_path / "room", "bench-room", n_views=8, width=32, height=24).transforms.parent
+    first = build_trainer(root, _tiny(max_steps=3))
+    first.run()
+    assert ckpt.load_checkpoint(root / "model")["step"] == 3
+    # asked for the "nerfacto" preset, but the saved tiny cpu-fast config wins and runs to its own 3 steps
+    rec = workflow.train_project(root, preset="nerfacto", minutes=1.0)
+    assert rec["preset"] == "cpu-fast" and rec["steps"] == 3 and rec["reason"] == "max_steps"
