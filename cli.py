@@ -241,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
     from cloudstudio.segmentation.cli_commands import add_parsers as add_segment
     add_segment(sub)
     add_panoptic_bench(bsub)
+    from cloudstudio.segmentation.export_cli import add_parsers as add_export
+    add_export(sub)
+    from cloudstudio.bench.export import add_bench_parser as add_export_bench
+    add_export_bench(bsub)
     from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers as add_session
     add_session(sub)
     add_bench_parser(bsub)

@@ -1,0 +1,138 @@
+"""Export a trained project's whole scene: a point cloud (PLY) or a mesh (OBJ / PLY / GLB).
+
+``export_scene(project, what, fmt)`` loads PROJECT/model (TrainedModel.load), takes the project's
+training cameras (nerf.data.load_project_scene; ``views`` evenly spaced ones when given), bakes
+(nerf.bake) and writes (io.export) to PROJECT/exports/scene-<what>.<fmt> unless ``out`` says
+otherwise. Capture coordinates throughout (the frame of the project's cameras).
+
+``progress(stage, done, total)``: stage is "render:Rendering views" while views render (done =
+views so far), then "fuse:Building the mesh" / "fuse:Cleaning the points" and
+"write:Writing <file>" with (0, 1) -> (1, 1); the text after ":" is a label for a progress bar
+(cli.StageBars shows it). Thread affinity: the caller's thread; when ``cancel`` (threading.Event)
+is set the export stops after the current view and raises ``ExportCancelled``; nothing is written.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from cloudstudio.io.errors import InputError
+
+StageProgress = Callable[[str, int, int], None]
+
+
+class ExportCancelled(Exception):
+    """The export was cancelled (cancel Event set); nothing was written."""
+
+
+@dataclass(frozen=True)
+class ExportSettings:
+    """views: None = every training view; scale: render resolution factor; voxel: None = from
+    the scene extent (nerf.bake.BakeConfig); device: auto | cpu | cuda."""
+
+    views: int | None = 40
+    scale: float = 0.5
+    voxel: float | None = None
+    min_accumulation: float = 0.9
+    device: str = "auto"
+
+
+def require_model(project: Path | str) -> Path:
+    """PROJECT/model when it holds a checkpoint (cheap: no loading), else InputError."""
+    from cloudstudio.nerf import checkpoint as ckpt
+
+    model_dir = Path(project) / "model"
+    if not ckpt.has_checkpoint(model_dir):
+        raise InputError(f"'{project}' has no trained model ({model_dir / ckpt.CHECKPOINT_NAME} is missing).",
+                         f"Run `cloudstudio train {project}` first.")
+    return model_dir
+
+
+def load_trained(project: Path | str, device: str = "auto"):
+    """TrainedModel of PROJECT/model, or InputError naming the missing checkpoint."""
+    from cloudstudio.nerf.render_api import TrainedModel
+
+    return TrainedModel.load(require_model(project), device)
+
+
+def project_cameras(project: Path | str, views: int | None = None) -> list[tuple]:
+    """(Intrinsics, c2w) of the project's training cameras; ``views`` evenly spaced ones."""
+    from cloudstudio.nerf.data import load_project_scene
+
+    scene = load_project_scene(project)
+    idx = list(scene.train_indices) or list(range(len(scene.c2w)))
+    if views is not None and 0 < views < len(idx):
+        idx = [idx[k] for k in np.linspace(0, len(idx) - 1, views).round().astype(int)]
+    return [(scene.intrinsics[i], scene.c2w[i]) for i in idx]
+
+
+def default_out(project: Path | str, what: str, fmt: str, name: str = "scene") -> Path:
+    return Path(project) / "exports" / f"{name}-{what}.{fmt}"
+
+
+def _render_progress(progress: StageProgress | None) -> Callable[[int, int], None] | None:
+    if progress is None:
+        return None
+    return lambda done, total: progress("render:Rendering views", done, total)
+
+
+def bake_scene(project: Path | str, what: str, settings: ExportSettings = ExportSettings(),
+               progress: StageProgress | None = None, cancel: threading.Event | None = None):
+    """-> (BakedCloud | BakedMesh, cameras) of the project's whole scene (no file written)."""
+    from cloudstudio.nerf.bake import cloud_from_views, mesh_from_views, render_rgbd
+
+    s = settings
+    tm = load_trained(project, s.device)
+    cams = project_cameras(project, s.views)
+    rgbd = render_rgbd(tm, cams, s.scale, cancel, _render_progress(progress))
+    if rgbd is None or (cancel is not None and cancel.is_set()):
+        raise ExportCancelled()
+    stage = "fuse:Building the mesh" if what == "mesh" else "fuse:Cleaning the points"
+    if progress is not None:
+        progress(stage, 0, 1)
+    if what == "mesh":
+        baked = mesh_from_views(rgbd, s.min_accumulation, s.voxel, cancel=cancel)
+        if baked is None:
+            raise ExportCancelled()
+    else:
+        baked = cloud_from_views(rgbd, s.min_accumulation, s.voxel)
+    if progress is not None:
+        progress(stage, 1, 1)
+    return baked, cams
+
+
+def write_baked(baked, what: str, fmt: str, out: Path, progress: StageProgress | None = None) -> Path:
+    """Write a BakedCloud / BakedMesh to ``out`` in ``fmt``; -> out."""
+    from cloudstudio.io.export import write_mesh, write_point_cloud
+
+    if progress is not None:
+        progress(f"write:Writing {out.name}", 0, 1)
+    if what == "mesh":
+        if len(baked.faces) == 0:
+            raise InputError("The mesh came out empty: the model saw no opaque surface from these views.",
+                             "Train the model longer, or export with more --views.")
+        write_mesh(out, baked.vertices, baked.faces, baked.vertex_colors, fmt)
+    else:
+        if len(baked.points) == 0:
+            raise InputError("The point cloud came out empty: no pixel was opaque enough.",
+                             "Train the model longer, or export with more --views.")
+        write_point_cloud(out, baked.points, baked.colors, baked.normals)
+    if progress is not None:
+        progress(f"write:Writing {out.name}", 1, 1)
+    return out
+
+
+def export_scene(project: Path | str, what: str, fmt: str, out: Path | None = None,
+                 settings: ExportSettings = ExportSettings(), progress: StageProgress | None = None,
+                 cancel: threading.Event | None = None) -> Path:
+    """Bake and write the whole scene; -> the written file (module docstring)."""
+    from cloudstudio.io.export import check_export
+
+    check_export(what, fmt)
+    out = Path(out) if out is not None else default_out(project, what, fmt)
+    baked, _ = bake_scene(project, what, settings=settings, progress=progress, cancel=cancel)
+    return write_baked(baked, what, fmt, out, progress)

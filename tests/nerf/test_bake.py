@@ -1,0 +1,295 @@
+"""Baking: back-projection on a known plane, point cloud and TSDF mesh of an analytically rendered
+box room (exact ray distances from Open3D's ray caster), the glue to a real TrainedModel
+(capture <-> model frame), cancel and progress.
+
+``box_room_views`` / ``raycast_views`` are reused by tests/segmentation/test_export_cli.py.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cloudstudio.io.cameras import Intrinsics, import_open3d, pixel_rays
+from cloudstudio.nerf.bake import (
+    BakeConfig,
+    RGBDView,
+    backproject_distance,
+    bake_point_cloud,
+    cloud_from_views,
+    distance_to_z,
+    mesh_from_views,
+    valid_pixels,
+)
+
+ROOM_LO, ROOM_HI = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0])  # a 2 m cube room
+
+
+def look_at(centre, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """c2w (OpenCV axes: +z forward, +y down) of a camera at centre looking at target."""
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up) if abs(np.dot(z, up)) < 0.99 else np.cross(z, (0.0, 1.0, 0.0))
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def raycast_views(meshes, cameras, colours) -> list[RGBDView]:
+    """Exact RGB-D views of triangle meshes: distance = Open3D's t_hit along unit pixel-centre
+    rays; each mesh coloured ``colours[k]`` (uint8 rgb); misses get accumulation 0."""
+    o3d = import_open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    ids = [scene.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                               o3d.core.Tensor(np.asarray(m.faces, np.uint32))) for m in meshes]
+    lut = np.zeros((max(ids) + 2, 3), np.uint8)
+    lut[ids] = colours
+    views = []
+    for intr, c2w in cameras:
+        o, d = pixel_rays(intr, c2w, undistort=False)
+        rays = np.concatenate([o, d], -1).reshape(-1, 6).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy().reshape(intr.height, intr.width)
+        geom = hit["geometry_ids"].numpy().astype(np.int64).reshape(intr.height, intr.width)
+        ok = np.isfinite(t)
+        rgb = lut[np.where(ok, geom, len(lut) - 1)]
+        views.append(RGBDView(rgb, np.where(ok, t, 0).astype(np.float32), ok.astype(np.float32), intr, c2w))
+    return views
+
+
+def room_box():
+    import trimesh
+
+    box = trimesh.creation.box(bounds=np.stack([ROOM_LO, ROOM_HI]))
+    box.invert()  # faces point into the room, as seen from inside
+    return box
+
+
+def box_room_views(size: int = 48, extra_meshes=(), extra_colours=()) -> list[RGBDView]:
+    """A closed 2 m room seen from 10 cameras inside it (96 deg FOV), covering every wall."""
+    intr = Intrinsics(size, size, size * 0.45, size * 0.45, size / 2, size / 2)
+    centre = np.array([0.0, 0.0, 1.0])
+    cams = []
+    for target in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1),
+                   (1, 1, -1), (-1, -1, -1), (1, -1, 1), (-1, 1, 1)):
+        for shift in ((0.2, 0.1, 0.0),):
+            c = centre + np.array(shift)
+            cams.append((intr, look_at(c, c + np.asarray(target, float))))
+    return raycast_views([room_box(), *extra_meshes], cams, [(200, 60, 40), *extra_colours])
+
+
+def box_distance(points: np.ndarray) -> np.ndarray:
+    """Unsigned distance (N,) of points inside the room to its surface (the nearest wall)."""
+    return np.minimum(points - ROOM_LO, ROOM_HI - points).min(1)
+
+
+# ------------------------------------------------------------------------------ geometry core
+def test_backprojected_distance_lies_on_the_plane_and_z_matches() -> None:
+    # plane n.x = 2 with n tilted; each ray's distance to it is t = (2 - n.o) / (n.d)
+    intr = Intrinsics(40, 30, 35.0, 33.0, 19.3, 15.8)
+    c2w = look_at(np.array([0.3, -0.2, 0.1]), np.array([0.5, 0.3, 3.0]))
+    n = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    o, d = pixel_rays(intr, c2w, undistort=False)
+    t = (2.0 - o @ n) / (d @ n)
+    assert (t > 0).all()
+    pts = backproject_distance(t.astype(np.float64), intr, c2w)
+    assert len(pts) == 40 * 30
+    np.testing.assert_allclose(pts @ n, 2.0, atol=1e-9)
+    # the z-depth is the point's camera-frame z (distance times the cosine to the optical axis)
+    cam = (pts - c2w[:3, 3]) @ c2w[:3, :3]
+    np.testing.assert_allclose(distance_to_z(t, intr).reshape(-1), cam[:, 2], rtol=1e-6)
+    # float32 distances (what the renderer returns) stay on the plane within 1e-5
+    pts32 = backproject_distance(t.astype(np.float32), intr, c2w)
+    assert np.abs(pts32 @ n - 2.0).max() < 1e-5
+
+
+def test_valid_pixels_keep_grazing_planes_and_drop_depth_steps() -> None:
+    intr = Intrinsics(40, 30, 20.0, 20.0, 20.0, 15.0)
+    c2w = look_at(np.array([0.0, 0.0, 1.0]), np.array([5.0, 0.0, 0.7]))  # floor z = 0 seen at a grazing angle
+    o, d = pixel_rays(intr, c2w, undistort=False)
+    t = np.where(d[..., 2] < 0, -o[..., 2] / np.minimum(d[..., 2], -1e-12), 0).astype(np.float32)
+    acc = (t > 0).astype(np.float32)
+    floor = t > 0
+    view = RGBDView(np.zeros((30, 40, 3), np.uint8), t, acc, intr, c2w)
+    ok = valid_pixels(view, 0.9, 0.1)
+    # every floor pixel stays, except the row just below the horizon (its neighbour is a miss)
+    first_row = np.argmax(floor.any(1))
+    np.testing.assert_array_equal(ok[first_row + 1:], floor[first_row + 1:])
+    # a box in front of the floor: a depth step; the pixels on both sides of it go
+    t2 = t.copy()
+    t2[20:, 10:20] = 0.8
+    ok2 = valid_pixels(RGBDView(view.rgb, t2, acc, intr, c2w), 0.9, 0.1)
+    assert not ok2[25, 9] and not ok2[25, 10] and not ok2[25, 19] and not ok2[25, 20]
+    assert ok2[25, 14] and ok2[25, 5] and ok2[25, 30]  # inside the box's front, and the floor away from it
+    # an opacity threshold alone
+    np.testing.assert_array_equal(valid_pixels(view, 0.9, 0.0), floor)
+
+
+# ------------------------------------------------------------------------------ point cloud
+def test_point_cloud_of_the_box_room_lies_on_its_walls() -> None:
+    views = box_room_views()
+    rng = np.random.default_rng(0)
+    for v in views[:3]:  # flying pixels: 0.5 % of pixels at a random depth, well inside the room
+        k = rng.random(v.distance.shape) < 0.005
+        v.distance[k] *= rng.uniform(0.3, 0.7, k.sum())
+    cloud = cloud_from_views(views, 0.9, voxel=0.04)
+    assert len(cloud) > 2000 and cloud.points.dtype == np.float32 and cloud.colors.dtype == np.uint8
+    dist = box_distance(cloud.points.astype(np.float64))
+    # voxel averaging keeps points of one wall on that wall; only voxels across an edge of the
+    # room average two walls (off by < a voxel); the flying pixels are gone
+    assert np.mean(dist < 1e-5) > 0.9 and dist.max() < 0.04
+    np.testing.assert_array_equal(np.unique(cloud.colors, axis=0), [[200, 60, 40]])
+    # normals: along the wall's axis and facing into the room (towards the cameras)
+    # (away from the room's edges: a normal is fitted to neighbours within 3 voxels)
+    p = cloud.points.astype(np.float64)
+    wall_d = np.concatenate([p - ROOM_LO, ROOM_HI - p], 1)  # distance to each of the 6 walls
+    inward = np.array([1.0, 1, 1, -1, -1, -1])
+    wall = np.argmin(wall_d, 1)
+    interior = (dist < 1e-5) & (np.sort(wall_d, 1)[:, 1] > 3 * 0.04 + 0.01)
+    along = cloud.normals[np.arange(len(p)), wall % 3] * inward[wall]
+    assert interior.sum() > 1000 and along[interior].min() > 0.99
+
+
+def test_point_cloud_keep_filter_and_empty_input() -> None:
+    views = box_room_views(32)
+    floor = cloud_from_views(views, 0.9, voxel=0.05, keep=lambda p: p[:, 2] < 1e-4)
+    assert len(floor) > 100 and np.abs(floor.points[:, 2]).max() < 1e-4  # only the floor is left
+    for v in views:
+        v.accumulation[:] = 0.0
+    empty = cloud_from_views(views, 0.9, voxel=0.05)
+    assert len(empty) == 0 and empty.points.shape == (0, 3)
+
+
+# ------------------------------------------------------------------------------ mesh
+def test_tsdf_mesh_of_the_box_room_is_its_surface_and_closed() -> None:
+    voxel = 0.04
+    mesh = mesh_from_views(box_room_views(), 0.9, voxel)
+    assert len(mesh.faces) > 1000
+    # marching cubes puts the surface within a voxel of the walls
+    assert box_distance(mesh.vertices).max() < voxel
+    assert np.allclose(mesh.vertex_colors, np.array([200, 60, 40]) / 255, atol=2 / 255)
+    # every wall was seen, so the surface is closed: manifold3d accepted it; the volume it
+    # encloses is the room's 8 m^3 (a shell offset by under half a voxel: 24 m^2 x 0.02 m = 0.5)
+    import trimesh
+
+    assert mesh.watertight
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    assert tm.is_watertight and abs(abs(tm.volume) - 8.0) < 0.5
+
+
+def test_tsdf_mesh_of_an_open_surface_says_it_is_not_watertight() -> None:
+    views = box_room_views()[:1]  # one camera sees one wall: an open patch
+    mesh = mesh_from_views(views, 0.9, 0.04)
+    assert len(mesh.faces) > 100 and not mesh.watertight
+    assert box_distance(mesh.vertices).max() < 0.04
+    cfg_no_small = BakeConfig(min_component_fraction=0.5)
+    assert len(mesh_from_views(views, 0.9, 0.04, cfg_no_small).faces) <= len(mesh.faces)
+
+
+# ------------------------------------------------------------------------------ a real field
+def _tiny_trained_model():
+    import torch
+    from cloudstudio.nerf.model import NerfactoModel
+    from cloudstudio.nerf.render_api import TrainedModel
+
+    spec = importlib.util.spec_from_file_location("_tt_bake", Path(__file__).with_name("test_trainer.py"))
+    tt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tt)
+    torch.manual_seed(0)
+    cfg = tt.tiny_config().model
+    cfg.background_color = "last_sample"
+    model = NerfactoModel(cfg, num_images=2).eval()
+    to_model = np.diag([0.5, 0.5, 0.5, 1.0])  # capture -> model: scale 0.5, then a shift
+    to_model[:3, 3] = [0.1, -0.2, 0.05]
+    return TrainedModel(model, to_model)
+
+
+def test_bake_of_a_real_model_is_in_capture_coordinates() -> None:
+    import torch
+    from cloudstudio.nerf.data import camera_rays
+    from cloudstudio.nerf.model import render_in_chunks
+
+    tm = _tiny_trained_model()
+    intr = Intrinsics(32, 24, 30.0, 30.0, 16.0, 12.0)
+    c2w = look_at(np.array([0.2, 0.1, 0.3]), np.array([0.0, 1.0, 0.3]))
+    calls = []
+    cloud = bake_point_cloud(tm, [(intr, c2w)], scale=0.5, min_accumulation=0.0, voxel=1e-6,
+                             progress=lambda d, t: calls.append((d, t)),
+                             config=BakeConfig(depth_edge=0.0, outlier_neighbours=10 ** 9, normals=False))
+    assert calls == [(1, 1)] and len(cloud) == 16 * 12
+    # independently: the model's own rays and depth in the MODEL frame, mapped back to capture
+    small = intr.scaled(0.5)
+    o, d = camera_rays(small, tm.pose_to_model(c2w))
+    with torch.no_grad():
+        out = render_in_chunks(tm.model, tm.model.make_rays(o, d))
+    x_model = (o + d * out.depth.reshape(-1, 1)).double().numpy()
+    x_capture = (x_model - tm.to_model[:3, 3]) @ np.linalg.inv(tm.to_model[:3, :3]).T
+    got = cloud.points[np.lexsort(cloud.points.T)]
+    want = x_capture[np.lexsort(x_capture.T)]
+    np.testing.assert_allclose(got, want, atol=2e-5)
+
+
+def test_bake_cancel_returns_none() -> None:
+    tm = _tiny_trained_model()
+    intr = Intrinsics(16, 12, 15.0, 15.0, 8.0, 6.0)
+    cancel = threading.Event()
+    cancel.set()
+    assert bake_point_cloud(tm, [(intr, np.eye(4))] * 3, scale=1.0, cancel=cancel) is None
+    from cloudstudio.nerf.bake import bake_mesh
+
+    assert bake_mesh(tm, [(intr, np.eye(4))], cancel=cancel) is None
+    assert mesh_from_views(box_room_views(16), 0.9, 0.1, cancel=cancel) is None  # during fusion
+
+
+@pytest.mark.parametrize("scale", [0.25, 1.0])
+def test_render_size_follows_scale(scale) -> None:
+    from cloudstudio.nerf.bake import render_rgbd
+
+    tm = _tiny_trained_model()
+    views = render_rgbd(tm, [(Intrinsics(32, 24, 30.0, 30.0, 16.0, 12.0), np.eye(4))], scale)
+    assert views[0].distance.shape == (round(24 * scale), round(32 * scale))
+    assert views[0].intr.fx == pytest.approx(30.0 * scale)
+
+
+# ------------------------------------------------------------------------------ the bench's metrics
+def test_export_metrics_of_a_plane_offset_by_one_centimetre() -> None:
+    """bench/export.py: reconstruction = the GT square 1 cm higher -> every distance is 1 cm, so
+    chamfer = (0.01 + 0.01) / 2 = 0.01; all within 2 cm, none within 0.5 cm."""
+    import trimesh
+    from cloudstudio.bench.export import evaluate_cloud, evaluate_mesh
+
+    gt = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], process=False)
+    g = np.linspace(0.05, 0.95, 10)
+    gt_samples = np.stack(np.meshgrid(g, g, [0.0]), -1).reshape(-1, 3)
+    visible = np.ones(len(gt_samples), bool)
+    rec_v = np.asarray(gt.vertices) + [0, 0, 0.01]
+    m = evaluate_mesh(rec_v, np.asarray(gt.faces), gt, gt_samples, visible, 0.02, n=2000)
+    assert m["chamfer_m"] == pytest.approx(0.01, abs=1e-6)
+    assert m["accuracy"] == 1.0 and m["completeness"] == 1.0
+    m = evaluate_mesh(rec_v, np.asarray(gt.faces), gt, gt_samples, visible, 0.005, n=2000)
+    assert m["accuracy"] == 0.0 and m["completeness"] == 0.0
+    # a point cloud of the same offset plane; half the GT counted as unseen changes nothing here
+    c = evaluate_cloud(gt_samples + [0, 0, 0.01], gt, gt_samples, np.arange(len(gt_samples)) % 2 == 0, 0.02)
+    assert c["chamfer_m"] == pytest.approx(0.01, abs=1e-6) and c["completeness_all"] == 1.0
+
+
+def test_visible_samples_are_those_a_view_saw(tmp_path) -> None:
+    import json
+
+    from cloudstudio.bench.export import visible_samples
+
+    intr = Intrinsics(20, 10, 10.0, 10.0, 10.0, 5.0)  # sees x/z in [-1, 1], y/z in [-0.5, 0.5]
+    (tmp_path / "depth").mkdir()
+    np.save(tmp_path / "depth" / "00000.npy", np.full((10, 20), 2.0, np.float32))  # a wall at z = 2
+    (tmp_path / "gt.json").write_text(json.dumps({"intrinsics": intr.to_dict(), "c2w": [np.eye(4).tolist()]}))
+    samples = np.array([[0.5, 0.2, 2.0],    # on the wall, in view
+                        [2.5, 0.0, 2.0],    # on the wall's plane, outside the image (x / z = 1.25)
+                        [0.0, 0.0, 2.5],    # behind the wall
+                        [0.0, 0.0, 1.5],    # in front of it (free space)
+                        [0.0, 0.0, -2.0]])  # behind the camera
+    np.testing.assert_array_equal(visible_samples(samples, tmp_path, [0], 0.02), [True, False, False, False, False])
