@@ -248,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers as add_session
     add_session(sub)
     add_bench_parser(bsub)
+    from cloudstudio.editor.ui.cli_commands import add_bench_parser as add_editor_bench
+    from cloudstudio.editor.ui.cli_commands import add_parsers as add_editor
+    add_editor(sub)
+    add_editor_bench(bsub)
     return parser
 
 
@@ -263,7 +267,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
     if func is None:  # bare `cloudstudio`: the editor on a desktop, the help text in a terminal
         if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
-            return _open_editor(None)
+            code = _open_editor(None)
+            if code != 2:  # 2: no window could open after all
+                return code
         parser.print_help()
         return 0
     try:

@@ -21,6 +21,8 @@ in ``detail`` for the log, never in the dialog).
 
 ETA: elapsed × remaining / done since the job's first report with done > 0 (linear; stages here
 run at a steady rate once started, and the start-up time before the first step is excluded).
+A report with a different ``total`` starts a new stage (ingest: frames, then matched pairs, ...):
+the estimate restarts from it, since one stage's rate says nothing about the next's.
 Times in seconds from an injected monotonic clock. Progress posts are throttled to one per
 ``min_interval_s`` (default 0.05 s: a training loop reports every step, the window needs ~20 Hz),
 except the first, the last (done >= total) and any whose message changed.
@@ -224,6 +226,7 @@ class JobContext:
         self._done_first = 0.0
         self._last_post: float | None = None
         self._last_message: str | None = None
+        self._total: float | None = None  # total of the current stage (ETA restarts on change)
 
     @property
     def cancelled(self) -> bool:
@@ -243,6 +246,8 @@ class JobContext:
         """Report progress (throttled, see module docstring); raises Cancelled once cancelled."""
         self.check_cancelled()
         now = self._clock()
+        if total != self._total:
+            self._total, self._t_first = total, None
         if done > 0 and self._t_first is None:
             self._t_first, self._done_first = now, done
         last = total is not None and done >= total

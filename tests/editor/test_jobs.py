@@ -5,7 +5,6 @@ from __future__ import annotations
 import threading
 
 import pytest
-
 from cloudstudio.editor.jobs import (
     JobCancelled,
     JobContext,
@@ -222,3 +221,23 @@ def test_cancel_all_on_close_and_queue_bridge_timeout() -> None:
 def test_progress_fraction() -> None:
     assert Progress(3, 4).fraction == 0.75
     assert Progress(3, None).fraction is None and Progress(9, 4).fraction == 1.0
+
+
+def test_eta_restarts_when_the_stage_total_changes() -> None:
+    clock = FakeClock()
+
+    def job(ctx: JobContext) -> None:
+        for i in range(1, 4):              # stage 1: 3 frames, 10 s each
+            clock.t += 10.0
+            ctx.progress(i, 3, "frames")
+        for i in range(1, 4):              # stage 2: 100 pairs, 1 s each
+            clock.t += 1.0
+            ctx.progress(i * 10, 100, "pairs")
+
+    events, _ = run(job, clock=clock)
+    etas = [(e.progress.done, e.progress.total, e.progress.eta_s) for e in events if isinstance(e, JobProgress)]
+    # stage 2's estimate uses its own rate only: at done=20, (1 s) * (100-20) / (20-10) = 8 s;
+    # carrying stage 1's 10 s/frame over would give minutes.
+    assert etas[3] == (10, 100, None)
+    assert etas[4] == (20, 100, 1.0 * 80 / 10)
+    assert etas[5] == (30, 100, 2.0 * 70 / 20)

@@ -1,0 +1,122 @@
+"""Export actions of the editor (GUI-free, so they are tested without a display).
+
+- ``export_point_cloud(path, points, colors)``: binary PLY (io.ply) of the current proxy.
+- ``export_mesh_job(tm, cameras, path)``: a job baking a mesh from the field (nerf.bake.bake_mesh)
+  and writing it with trimesh; the format follows the suffix (.obj, .ply, .glb).
+- ``flythrough_job(tm, cameras, path, ...)``: a job rendering the field along the capture path
+  (cameras in capture order, ``frames_per_camera`` frames blended between neighbours' poses) and
+  writing an MP4 with OpenCV's mp4v codec, with progress per frame and Cancel.
+- ``save_png(path, rgb)``: a screenshot, written atomically.
+
+Units and frames: capture coordinates, the io.cameras convention. Thread affinity: the jobs run
+on a JobRunner worker; nothing here touches the GUI.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+from cloudstudio.io.atomic import atomic_write_bytes
+from cloudstudio.io.errors import InputError
+
+MESH_SUFFIXES = (".obj", ".ply", ".glb")
+
+
+def save_png(path: Path, rgb: np.ndarray) -> Path:
+    from PIL import Image
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def export_point_cloud(path: Path, points: np.ndarray, colors: np.ndarray) -> Path:
+    from cloudstudio.io.ply import write_points_ply
+    if points is None or len(points) == 0:
+        raise InputError("There is no point cloud to export yet.",
+                         "Open a project with cameras, or train until the preview appears.")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_points_ply(path, points, colors)
+    return path
+
+
+def export_mesh_job(tm, cameras: Sequence, path: Path, scale: float = 0.25) -> Callable:
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"'{path.name}' is not a mesh format cloudstudio writes.",
+                         f"Use one of: {', '.join(MESH_SUFFIXES)}.")
+
+    def job(ctx):
+        import trimesh
+        from cloudstudio.nerf.bake import bake_mesh
+        mesh = bake_mesh(tm, list(cameras), scale=scale, cancel=ctx.cancel_token,
+                         progress=lambda d, t: ctx.progress(d, t))
+        if mesh is None:
+            from cloudstudio.editor.jobs import Cancelled
+            raise Cancelled()
+        colours = np.clip(np.round(np.asarray(mesh.vertex_colors) * 255), 0, 255).astype(np.uint8)
+        tri = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colours, process=False)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, tri.export(file_type=path.suffix.lower()[1:]))
+        return path
+    return job
+
+
+def interpolate_path(c2ws: np.ndarray, frames_per_camera: int) -> list[np.ndarray]:
+    """Poses along the capture path: rotations by slerp, centres linearly, between neighbours."""
+    from scipy.spatial.transform import Rotation, Slerp
+    c2ws = np.asarray(c2ws, np.float64)
+    if len(c2ws) == 1 or frames_per_camera <= 1:
+        return [c for c in c2ws]
+    out = []
+    for a, b in itertools.pairwise(c2ws):
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))
+        for t in np.arange(frames_per_camera) / frames_per_camera:
+            m = np.eye(4)
+            m[:3, :3] = slerp([t]).as_matrix()[0]
+            m[:3, 3] = (1 - t) * a[:3, 3] + t * b[:3, 3]
+            out.append(m)
+    out.append(c2ws[-1].copy())
+    return out
+
+
+def flythrough_job(tm, cameras: Sequence, path: Path, width: int = 320, every: int = 1,
+                   frames_per_camera: int = 2, fps: float = 12.0) -> Callable:
+    """Job writing an MP4 along cameras[::every] at `width` px (height keeps the aspect)."""
+    cams = list(cameras)[::max(1, every)]
+    if not cams:
+        raise InputError("The project has no cameras to fly along.", "Open a project with cameras first.")
+    intr0 = cams[0][0]
+    scale = width / intr0.width
+    intr = intr0.without_distortion().scaled(scale, (2 * round(intr0.height * scale / 2)) / intr0.height)
+    poses = interpolate_path(np.stack([c for _, c in cams]), frames_per_camera)
+
+    def job(ctx):
+        import cv2
+        from cloudstudio.nerf.render_api import render_view
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.part.mp4")
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (intr.width, intr.height))
+        if not writer.isOpened():
+            raise InputError(f"OpenCV cannot write the video '{path}'.", "Choose another folder.")
+        try:
+            for i, c2w in enumerate(poses):
+                ctx.progress(i, len(poses))
+                view = render_view(tm, intr, c2w, cancel=ctx.cancel_token)
+                if view is None:
+                    ctx.check_cancelled()
+                rgb = np.round(np.clip(view.rgb, 0, 1) * 255).astype(np.uint8)
+                writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            ctx.progress(len(poses), len(poses))
+        except BaseException:
+            writer.release()
+            tmp.unlink(missing_ok=True)
+            raise
+        writer.release()
+        tmp.replace(path)  # the finished file appears at once (rename is atomic)
+        return path
+    return job

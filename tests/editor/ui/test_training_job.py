@@ -1,0 +1,80 @@
+"""Training as an editor job, without a GUI: metrics, snapshots, pause, cancel saves and resumes."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+from cloudstudio.editor.jobs import (
+    JobCancelled,
+    JobFinished,
+    JobPaused,
+    JobRunner,
+    QueueBridge,
+)
+from cloudstudio.editor.ui.training import TrainSettings, train_job
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Path:
+    from cloudstudio.io.synthetic import write_scene
+    root = tmp_path_factory.mktemp("train") / "room"
+    write_scene(root, "room-living-3", n_views=6, width=48, height=36)
+    return root
+
+
+def test_train_pause_cancel_resume(scene: Path) -> None:
+    import torch
+    torch.set_num_threads(2)
+    bridge, events, samples, snaps = QueueBridge(), [], [], []
+    runner = JobRunner(bridge, events.append, min_interval_s=0.0)
+    settings = TrainSettings(preset="cpu-fast", max_steps=40, snapshot_every_s=0.0, metrics_every_s=0.0,
+                             early_stop=False, device="cpu")
+    main = threading.get_ident()
+    h = runner.start("train", train_job(scene, settings, bridge, samples.extend,
+                                        lambda tm: snaps.append((tm.step, threading.get_ident() == main))))
+    bridge.run_until(lambda: samples and samples[-1].step >= 3, 240)
+    h.pause()
+    bridge.run_until(lambda: any(isinstance(e, JobPaused) and e.paused for e in events), 60)
+    paused_at = samples[-1].step
+    bridge.run_pending()
+    assert samples[-1].step <= paused_at + 1          # at most the step in flight finishes
+    h.cancel()
+    bridge.run_until(lambda: isinstance(events[-1], JobCancelled | JobFinished), 120)
+    assert isinstance(events[-1], JobCancelled)
+    assert [s.step for s in samples] == list(range(1, len(samples) + 1))   # every step, in order
+    assert all(on_main for _, on_main in snaps) and snaps[-1][0] == samples[-1].step
+    from cloudstudio.nerf import checkpoint as ckpt
+    assert ckpt.has_checkpoint(scene / "model")
+    stopped = samples[-1].step
+
+    # a new job resumes from the saved checkpoint and stops at the total of 40 steps... here 2 more
+    events.clear()
+    samples.clear()
+    more = TrainSettings(preset="cpu-fast", max_steps=stopped + 2, snapshot_every_s=1e9,
+                         metrics_every_s=0.0, early_stop=False, device="cpu")
+    runner.start("train", train_job(scene, more, bridge, samples.extend, lambda tm: None))
+    bridge.run_until(lambda: events and isinstance(events[-1], JobFinished | JobCancelled), 240)
+    assert isinstance(events[-1], JobFinished), events[-1]
+    assert [s.step for s in samples] == [stopped + 1, stopped + 2]
+    assert events[-1].result["steps"] == stopped + 2 and events[-1].result["reason"] == "max_steps"
+
+
+def test_proxy_bake_matches_nerf_bake(scene: Path) -> None:
+    # chunked rendering must not change the proxy: same cloud as nerf.bake's (normals off)
+    import numpy as np
+    from cloudstudio.editor.ui.training import bake_proxy
+    from cloudstudio.nerf.bake import BakeConfig, bake_point_cloud
+    from cloudstudio.nerf.data import load_project_scene
+    from cloudstudio.nerf.render_api import TrainedModel
+    tm = TrainedModel.load(scene / "model", "cpu")       # written by the test above
+    data = load_project_scene(scene)
+    cams = list(zip(data.intrinsics, data.c2w))[:3]
+    ours = bake_proxy(tm, cams, scale=0.5)
+    ref = bake_point_cloud(tm, cams, scale=0.5, min_accumulation=0.9, config=BakeConfig(normals=False))
+    assert len(ours) == len(ref)
+    np.testing.assert_allclose(ours.points, ref.points, atol=1e-5)
+    np.testing.assert_array_equal(ours.colors, ref.colors)
