@@ -135,8 +135,31 @@ def read_point_cloud(path: Path | str) -> dict[str, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------ meshes
-def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None, fmt: str) -> bytes:
-    """The file contents of a mesh in ``fmt`` ("obj" | "ply" | "glb")."""
+def up_to_y(up: np.ndarray) -> np.ndarray:
+    """(4, 4) rotation taking the scene's ``up`` (3,) to +Y, glTF's up axis (a rotation about the
+    axis up x Y; the identity when up is already +Y, a half turn about X when it is -Y)."""
+    u = np.asarray(up, np.float64)
+    u = u / np.linalg.norm(u)
+    y = np.array([0.0, 1.0, 0.0])
+    axis, c = np.cross(u, y), float(u @ y)
+    T = np.eye(4)
+    if np.linalg.norm(axis) < 1e-12:
+        T[:3, :3] = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+        return T
+    k = axis / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    s = np.linalg.norm(axis)
+    T[:3, :3] = np.eye(3) + s * K + (1 - c) * K @ K  # Rodrigues
+    return T
+
+
+def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None, fmt: str,
+               up: np.ndarray | None = None) -> bytes:
+    """The file contents of a mesh in ``fmt`` ("obj" | "ply" | "glb").
+
+    Vertices are always written in capture coordinates. glTF viewers take +Y as up, so a GLB with
+    ``up`` given carries the rotation ``up_to_y(up)`` as its node transform: Blender and the like
+    show the room upright while the vertex data stay in capture coordinates."""
     import trimesh
 
     check_export("mesh", fmt)
@@ -146,7 +169,12 @@ def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarra
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
                            vertex_colors=cols, process=False)
     extra = {"include_color": cols is not None, "include_normals": False} if fmt == "obj" else {}
-    data = mesh.export(file_type=fmt, **extra)
+    if fmt == "glb" and up is not None:
+        scene = trimesh.Scene()
+        scene.add_geometry(mesh, node_name="scene", transform=up_to_y(up))
+        data = scene.export(file_type="glb")
+    else:
+        data = mesh.export(file_type=fmt, **extra)
     return data.encode("utf-8") if isinstance(data, str) else bytes(data)
 
 
@@ -158,11 +186,13 @@ def load_mesh_bytes(data: bytes, fmt: str):
 
 
 def write_mesh(path: Path | str, vertices: np.ndarray, faces: np.ndarray,
-               vertex_colors: np.ndarray | None = None, fmt: str | None = None) -> Path:
-    """Write a triangle mesh as OBJ / PLY / GLB (from ``fmt`` or the suffix; checked, atomic)."""
+               vertex_colors: np.ndarray | None = None, fmt: str | None = None,
+               up: np.ndarray | None = None) -> Path:
+    """Write a triangle mesh as OBJ / PLY / GLB (from ``fmt`` or the suffix; checked, atomic);
+    ``up``: see mesh_bytes (GLB only)."""
     path = Path(path)
     fmt = fmt or format_of(path)
-    data = mesh_bytes(vertices, faces, vertex_colors, fmt)
+    data = mesh_bytes(vertices, faces, vertex_colors, fmt, up)
     back = load_mesh_bytes(data, fmt)
     if len(back.vertices) != len(vertices) or len(back.faces) != len(faces):
         raise RuntimeError(f"the {fmt.upper()} written for {path} reads back {len(back.vertices)} vertices and "

@@ -105,8 +105,10 @@ def bake_scene(project: Path | str, what: str, settings: ExportSettings = Export
     return baked, cams
 
 
-def write_baked(baked, what: str, fmt: str, out: Path, progress: StageProgress | None = None) -> Path:
-    """Write a BakedCloud / BakedMesh to ``out`` in ``fmt``; -> out."""
+def write_baked(baked, what: str, fmt: str, out: Path, progress: StageProgress | None = None,
+                up: np.ndarray | None = None) -> Path:
+    """Write a BakedCloud / BakedMesh to ``out`` in ``fmt``; -> out. ``up`` (the scene's up vector)
+    makes a GLB stand upright in glTF viewers (io.export.mesh_bytes)."""
     from cloudstudio.io.export import write_mesh, write_point_cloud
 
     if progress is not None:
@@ -115,7 +117,7 @@ def write_baked(baked, what: str, fmt: str, out: Path, progress: StageProgress |
         if len(baked.faces) == 0:
             raise InputError("The mesh came out empty: the model saw no opaque surface from these views.",
                              "Train the model longer, or export with more --views.")
-        write_mesh(out, baked.vertices, baked.faces, baked.vertex_colors, fmt)
+        write_mesh(out, baked.vertices, baked.faces, baked.vertex_colors, fmt, up)
     else:
         if len(baked.points) == 0:
             raise InputError("The point cloud came out empty: no pixel was opaque enough.",
@@ -135,4 +137,14 @@ def export_scene(project: Path | str, what: str, fmt: str, out: Path | None = No
     check_export(what, fmt)
     out = Path(out) if out is not None else default_out(project, what, fmt)
     baked, _ = bake_scene(project, what, settings=settings, progress=progress, cancel=cancel)
-    return write_baked(baked, what, fmt, out, progress)
+    return write_baked(baked, what, fmt, out, progress, up=scene_up(project))
+
+
+def scene_up(project: Path | str) -> np.ndarray | None:
+    """The project's up vector (3,) in capture coordinates, None when it has no cameras file."""
+    from cloudstudio.nerf.data import load_project_scene
+
+    root = Path(project)
+    if not ((root / "sfm" / "scene.json").is_file() or (root / "transforms.json").is_file()):
+        return None
+    return np.asarray(load_project_scene(root).up, np.float64)

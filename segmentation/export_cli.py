@@ -206,5 +206,7 @@ def export_object(project: Path | str, obj_id: int, what: str, fmt: str, out: Pa
     check_export(what, fmt)
     settings = settings or ExportSettings()
     out = Path(out) if out is not None else default_out(project, what, fmt, f"object-{obj_id}")
+    from cloudstudio.nerf.export import scene_up
+
     baked = bake_object(project, obj_id, what, settings, progress, cancel)
-    return write_baked(baked, what, fmt, out, progress)
+    return write_baked(baked, what, fmt, out, progress, up=scene_up(project))

@@ -107,3 +107,23 @@ def test_a_failed_check_leaves_the_old_file_untouched(tmp_path, monkeypatch) -> 
 def test_mismatched_colours_are_refused(tmp_path) -> None:
     with pytest.raises(ValueError, match="colors has 2 rows for 3 points"):
         ex.write_point_cloud(tmp_path / "p.ply", np.zeros((3, 3)), np.zeros((2, 3)))
+
+
+def test_glb_carries_the_rotation_that_stands_the_scene_upright(tmp_path) -> None:
+    import trimesh
+    from cloudstudio.io.export import up_to_y, write_mesh
+    # a triangle whose apex points along the scene's up (+z here, as in the synthetic rooms)
+    verts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 0, 2]])
+    faces = np.array([[0, 1, 2]])
+    path = write_mesh(tmp_path / "t.glb", verts, faces, up=np.array([0.0, 0.0, 1.0]))
+    scene = trimesh.load(path, file_type="glb", process=False)
+    (name,) = scene.graph.nodes_geometry
+    T, geom = scene.graph[name]
+    np.testing.assert_allclose(scene.geometry[geom].vertices, verts, atol=1e-6)  # data in capture coords
+    # +z goes to +y (glTF up): the apex (0, 0, 2) -> (0, 2, 0); +x stays +x (rotation about x)
+    np.testing.assert_allclose(T[:3, :3] @ verts[2], [0, 2, 0], atol=1e-6)
+    np.testing.assert_allclose(T[:3, :3] @ verts[1], [1, 0, 0], atol=1e-6)
+    for up in ([0, 1, 0], [0, -1, 0], [0.3, -0.2, 0.9]):
+        R = up_to_y(np.array(up, float))[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(R @ (np.array(up) / np.linalg.norm(up)), [0, 1, 0], atol=1e-12)
