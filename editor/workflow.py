@@ -6,8 +6,8 @@ project's checkpoint up to the time budget, ``ensure_demo_project`` keeps an ing
 instead of re-running SfM. Nothing here touches a GUI.
 
 Progress: ``progress(stage, done, total)`` with stage one of "render", "capture", "features",
-"matching", "mapping" (ingest's own stages), "train" (done = seconds trained, total = the budget in
-seconds), "export:<what>" (views rendered). Thread affinity: every function runs on the caller's
+"matching", "mapping" (ingest's own stages), nerf.export's
+"render:...", "fuse:...", "write:..." stages (the text after ":" is a label). Thread affinity: every function runs on the caller's
 thread (a worker in the editor); ``control`` (nerf.trainer.TrainControl) may be poked from any
 thread to pause, resume or cancel training.
 """
@@ -84,11 +84,14 @@ def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None
             proj.close_log()
 
 
-def export_project(project: Path, what: str, fmt: str, progress: Progress | None = None) -> Path:
-    """PROJECT/exports/scene-<what>.<fmt> from the trained field (nerf.export)."""
-    from cloudstudio.nerf.export import export_scene
-    cb = (lambda d, t: progress(f"export:{what}", d, t)) if progress else None
-    return export_scene(Path(project), what, fmt, None, progress=cb)
+DEMO_EXPORT_VIEWS = 20  # bench export on bench-room: 20 views give the same mesh Chamfer as 40 in 2/3 of the time
+
+
+def export_project(project: Path, targets=(("pointcloud", "ply"), ("mesh", "ply")),
+                   progress: Progress | None = None, views: int | None = DEMO_EXPORT_VIEWS) -> list[Path]:
+    """PROJECT/exports/scene-<what>.<fmt> for each (what, fmt), from one set of rendered views."""
+    from cloudstudio.nerf.export import ExportSettings, export_scenes
+    return export_scenes(Path(project), list(targets), settings=ExportSettings(views=views), progress=progress)
 
 
 def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = False, exports: bool = True,
@@ -104,10 +107,9 @@ def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = Fals
         result.lines.append(f"Trained:            {rec['steps']} steps, {rec['train_seconds'] / 60:.1f} min "
                             f"({rec['preset']}), held-out PSNR {psnr}")
     if exports and minutes > 0:
-        for what, fmt in (("pointcloud", "ply"), ("mesh", "ply")):
-            path = export_project(project, what, fmt, progress)
+        for path in export_project(project, progress=progress):
             result.exports.append(path)
-            result.lines.append(f"Exported {what + ':':<11} {path}")
+            result.lines.append(f"Exported:           {path}")
     return result
 
 

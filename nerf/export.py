@@ -15,7 +15,7 @@ is set the export stops after the current view and raises ``ExportCancelled``; n
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,6 +83,14 @@ def _render_progress(progress: StageProgress | None) -> Callable[[int, int], Non
 def bake_scene(project: Path | str, what: str, settings: ExportSettings = ExportSettings(),
                progress: StageProgress | None = None, cancel: threading.Event | None = None):
     """-> (BakedCloud | BakedMesh, cameras) of the project's whole scene (no file written)."""
+    baked, cams = bake_scene_all(project, (what,), settings, progress, cancel)
+    return baked[what], cams
+
+
+def bake_scene_all(project: Path | str, whats: Sequence[str], settings: ExportSettings = ExportSettings(),
+                   progress: StageProgress | None = None, cancel: threading.Event | None = None):
+    """-> ({what: BakedCloud | BakedMesh}, cameras): the views are rendered once for all ``whats``
+    (rendering is nearly all of an export's time on a CPU)."""
     from cloudstudio.nerf.bake import cloud_from_views, mesh_from_views, render_rgbd
 
     s = settings
@@ -91,18 +99,20 @@ def bake_scene(project: Path | str, what: str, settings: ExportSettings = Export
     rgbd = render_rgbd(tm, cams, s.scale, cancel, _render_progress(progress))
     if rgbd is None or (cancel is not None and cancel.is_set()):
         raise ExportCancelled()
-    stage = "fuse:Building the mesh" if what == "mesh" else "fuse:Cleaning the points"
-    if progress is not None:
-        progress(stage, 0, 1)
-    if what == "mesh":
-        baked = mesh_from_views(rgbd, s.min_accumulation, s.voxel, cancel=cancel)
-        if baked is None:
-            raise ExportCancelled()
-    else:
-        baked = cloud_from_views(rgbd, s.min_accumulation, s.voxel)
-    if progress is not None:
-        progress(stage, 1, 1)
-    return baked, cams
+    out = {}
+    for what in whats:
+        stage = "fuse:Building the mesh" if what == "mesh" else "fuse:Cleaning the points"
+        if progress is not None:
+            progress(stage, 0, 1)
+        if what == "mesh":
+            out[what] = mesh_from_views(rgbd, s.min_accumulation, s.voxel, cancel=cancel)
+            if out[what] is None:
+                raise ExportCancelled()
+        else:
+            out[what] = cloud_from_views(rgbd, s.min_accumulation, s.voxel)
+        if progress is not None:
+            progress(stage, 1, 1)
+    return out, cams
 
 
 def write_baked(baked, what: str, fmt: str, out: Path, progress: StageProgress | None = None,
@@ -138,6 +148,19 @@ def export_scene(project: Path | str, what: str, fmt: str, out: Path | None = No
     out = Path(out) if out is not None else default_out(project, what, fmt)
     baked, _ = bake_scene(project, what, settings=settings, progress=progress, cancel=cancel)
     return write_baked(baked, what, fmt, out, progress, up=scene_up(project))
+
+
+def export_scenes(project: Path | str, targets: Sequence[tuple[str, str]], settings: ExportSettings = ExportSettings(),
+                  progress: StageProgress | None = None, cancel: threading.Event | None = None) -> list[Path]:
+    """Several exports [(what, fmt), ...] from one set of rendered views; -> the written files
+    (each at its default place PROJECT/exports/scene-<what>.<fmt>)."""
+    from cloudstudio.io.export import check_export
+
+    for what, fmt in targets:
+        check_export(what, fmt)
+    baked, _ = bake_scene_all(project, sorted({w for w, _ in targets}), settings, progress, cancel)
+    up = scene_up(project)
+    return [write_baked(baked[w], w, f, default_out(project, w, f), progress, up=up) for w, f in targets]
 
 
 def scene_up(project: Path | str) -> np.ndarray | None:

@@ -147,3 +147,15 @@ def test_format_follows_the_output_suffix_and_bad_pairs_fail_before_work(tmp_pat
         _run(tmp_path, "--what", "pointcloud", "-o", tmp_path / "x.obj")
     with pytest.raises(InputError, match="Unknown export format 'stl'"):
         _run(tmp_path, "--what", "mesh", "-o", tmp_path / "x.stl")
+
+
+def test_several_scene_exports_render_the_views_once(project) -> None:
+    from cloudstudio.io.export import read_mesh
+    from cloudstudio.nerf.export import export_scenes
+    root, rendered = project
+    paths = export_scenes(root, [("pointcloud", "ply"), ("mesh", "obj"), ("mesh", "glb")])
+    assert rendered == [len(_cameras())]  # one rendering pass for the three files
+    assert [p.name for p in paths] == ["scene-pointcloud.ply", "scene-mesh.obj", "scene-mesh.glb"]
+    assert len(read_point_cloud(paths[0])["points"]) > 1000
+    obj, glb = read_mesh(paths[1]), read_mesh(paths[2])
+    assert len(obj.faces) == len(glb.faces) > 100
