@@ -2,15 +2,26 @@
 
 A scene is rendered by name (io.synthetic.named_scene: "room-<layout>-<seed>", "demo",
 "bench-room"), segmented from its TRAINING views' depth and scored on its TEST views
-(segmentation.metrics, Panoptic Lifting's PQ^scene). Depth is the renderer's ground truth for
-now ("depth_source": "ground-truth"): the radiance field is not trained end to end yet, so these
-figures bound what the geometry-first method reaches; rendered depth will be a second source.
-"seconds" = segmentation time (fusion + stuff + things, what runs after training) plus the time
-to produce the masks of all test views. A small speed-vs-error table varies the TSDF voxel size
-and the number of training views used.
+(segmentation.metrics, Panoptic Lifting's PQ^scene). Two depth sources:
+
+- ``--source gt`` ("depth_source": "ground-truth"): the renderer's exact depth, full size. This
+  bounds what the geometry-first method reaches. "seconds" = segmentation (fusion + stuff +
+  things) plus the masks of all test views.
+- ``--source nerf`` ("depth_source": "nerf"): the room is trained first (cpu-fast, ``--minutes``;
+  an existing model in ``--work`` is resumed up to that budget, so a rerun does not retrain),
+  then depth and colour are RENDERED from the field (segmentation.nerf_source) at
+  ``render_scale`` of the capture size. "seconds" = what a user waits after training: rendering
+  the training views used + fusion + stuff + things. Test views are scored at the render scale
+  (ground-truth masks resized, nearest) with masks from RENDERED test depth ("pq_scene"), and,
+  to separate label errors from depth errors, from ground-truth test depth
+  ("pq_scene_gt_test_depth"); rendering the test views is scoring, not counted in "seconds".
+
+A small speed-vs-error table ("sweep") varies the TSDF voxel size and the number of views (gt),
+or the render scale and number of views (nerf; rendered views are cached and each row's
+"seconds" is its own views' render time plus its segmentation time).
 
 JSON keys (read by scripted checks): scene, pq_scene, sq, rq, miou, miou_stuff, seconds,
-depth_source, stages, per_class, sweep.
+depth_source, stages, per_class, sweep (+ nerf: train, pq_scene_gt_test_depth, render_scale).
 """
 
 from __future__ import annotations
@@ -22,30 +33,149 @@ import tempfile
 import time
 from pathlib import Path
 
-
 DEFAULT_SIZE = (320, 240)
+NERF_SCALE, NERF_VIEWS = 0.4, 12         # the default after-training setting (<= 60 s, measured)
+NERF_SWEEP = ((0.25, 8), (0.25, 16), (0.4, 8), (0.4, 16))
+GT_SWEEP = ((0.05, None), (0.03, None), (0.02, None), (None, 8), (None, 16))
 
 
-def evaluate(scene_dir: Path, voxel: float | None = None, max_views: int | None = None) -> dict:
-    """Segment ``scene_dir`` (a written synthetic scene) and score its test views."""
-    from cloudstudio.segmentation.fusion import FusionConfig, SyntheticDepthSource
+def _score(scene, test_views, gts) -> dict:
+    """Panoptic scores of ``scene`` on ``test_views`` [(depth, intr, c2w)] against ``gts`` [(sem, inst)]."""
     from cloudstudio.segmentation.metrics import panoptic_quality
+
+    preds = [scene.panoptic_mask(d, intr, c2w) for d, intr, c2w in test_views]
+    return panoptic_quality([p[0] for p in preds], [p[1] for p in preds],
+                            [g[0] for g in gts], [g[1] for g in gts]).as_dict()
+
+
+def _segments(scene) -> list[dict]:
+    return [{"id": s.id, "class": s.cls, "name": s.name} for s in scene.segments.values()]
+
+
+def evaluate(scene_dir: Path, voxel: float | None = None, max_views: int | None = None,
+             config=None) -> dict:
+    """Segment ``scene_dir`` (a written synthetic scene) from ground-truth depth; score its test views."""
+    from cloudstudio.segmentation.fusion import FusionConfig, SyntheticDepthSource
     from cloudstudio.segmentation.pipeline import SegmentConfig, segment
 
     src = SyntheticDepthSource(scene_dir, "train", max_views=max_views)
+    config = config or SegmentConfig()
+    if voxel is not None:
+        config = SegmentConfig(FusionConfig(voxel=voxel), config.stuff, config.things, config.split)
     t0 = time.perf_counter()
-    scene, stages = segment(src, src.c2w[src.indices], SegmentConfig(fusion=FusionConfig(voxel=voxel)))
+    scene, stages = segment(src, src.c2w[src.indices], config)
     test = SyntheticDepthSource(scene_dir, "test")
     t1 = time.perf_counter()
-    preds, gts = [], []
-    for i, (_, depth, intr, c2w) in zip(test.indices, test.views()):
-        preds.append(scene.panoptic_mask(depth, intr, c2w))
-        gts.append(test.ground_truth(i))
+    views = [(d, intr, c2w) for _, d, intr, c2w in test.views()]
+    res = _score(scene, views, [test.ground_truth(i) for i in test.indices])
     stages["masks"] = time.perf_counter() - t1
-    res = panoptic_quality([p[0] for p in preds], [p[1] for p in preds], [g[0] for g in gts], [g[1] for g in gts])
-    return {**res.as_dict(), "seconds": time.perf_counter() - t0, "stages": stages,
+    return {**res, "seconds": time.perf_counter() - t0, "stages": stages,
             "voxel": scene.field.voxel, "views_used": len(src.indices), "test_views": len(test.indices),
-            "segments": [{"id": s.id, "class": s.cls, "name": s.name} for s in scene.segments.values()]}
+            "segments": _segments(scene)}
+
+
+def train_room(scene_dir: Path, minutes: float, preset: str = "cpu-fast", log=print) -> dict:
+    """Train (or resume up to ``minutes`` in total) the field of a synthetic scene folder on the CPU."""
+    from cloudstudio.nerf import checkpoint as ckpt
+    from cloudstudio.nerf.cli_commands import build_trainer
+    from cloudstudio.nerf.trainer import TrainConfig
+
+    model_dir = scene_dir / "model"
+    if ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
+        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"))
+    else:
+        cfg = TrainConfig.for_preset(preset)
+    cfg.minutes, cfg.device = minutes, "cpu"
+    trainer = build_trainer(scene_dir, cfg)
+    trainer.resume()
+    log(f"training {scene_dir.name}: {cfg.preset}, from step {trainer.step_count}, up to {minutes} min")
+    s = trainer.run()
+    return {"preset": cfg.preset, "steps": s.steps, "train_seconds": round(s.seconds, 1),
+            "eval_psnr": s.eval_psnr, "reason": s.reason.value}
+
+
+class _TimedNerfViews:
+    """Rendered views of one scale, cached, each with its render seconds (for the sweep's rows)."""
+
+    def __init__(self, scene_dir: Path, scale: float) -> None:
+        from cloudstudio.segmentation.nerf_source import NerfDepthSource
+
+        self.src = NerfDepthSource(scene_dir, scale=scale)
+        self.seconds: dict[int, float] = {}
+
+    def source(self, n_views: int):
+        """A NerfDepthSource over ``n_views`` evenly spaced training views, renders shared."""
+        from cloudstudio.segmentation.nerf_source import NerfDepthSource
+
+        src = NerfDepthSource((self.src.model, self.src.scene), scale=self.src.scale, max_views=n_views)
+        for i in src.indices:
+            if i not in self.src._cache:
+                t = time.perf_counter()
+                self.src._cache[i] = self.src.render(i)
+                self.seconds[i] = time.perf_counter() - t
+        src._cache = self.src._cache
+        return src
+
+
+def evaluate_nerf(scene_dir: Path, views: _TimedNerfViews, n_views: int, test_views, gts, gt_test_views,
+                  config=None) -> dict:
+    """Segment from ``n_views`` rendered views; score on rendered (and ground-truth) test depth."""
+    from cloudstudio.segmentation.pipeline import rendered_depth_config, segment
+
+    src = views.source(n_views)
+    render_s = sum(views.seconds.get(i, 0.0) for i in src.indices)
+    t0 = time.perf_counter()
+    scene, stages = segment(src, src.c2w[src.indices], config or rendered_depth_config())
+    seg_s = time.perf_counter() - t0
+    stages["render"] = render_s
+    res = _score(scene, test_views, gts)
+    res_gt = _score(scene, gt_test_views, gts)
+    return {**res, "pq_scene_gt_test_depth": res_gt["pq_scene"], "miou_stuff_gt_test_depth": res_gt["miou_stuff"],
+            "seconds": render_s + seg_s, "stages": stages, "voxel": scene.field.voxel,
+            "views_used": len(src.indices), "render_scale": views.src.scale, "segments": _segments(scene)}
+
+
+def _nerf_test_views(scene_dir: Path, views: _TimedNerfViews):
+    """(rendered test views, resized ground truth, ground-truth-depth test views) at the render scale."""
+    import cv2
+
+    from cloudstudio.segmentation.fusion import SyntheticDepthSource
+
+    test = SyntheticDepthSource(scene_dir, "test")
+    rendered, gts, gt_depth = [], [], []
+    for i, (_, depth, _, c2w) in zip(test.indices, test.views()):
+        _, z, intr, _ = views.src.render(i)
+        size = (intr.width, intr.height)
+        rendered.append((z, intr, c2w))
+        gt_depth.append((cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST), intr, c2w))
+        gts.append(tuple(cv2.resize(m, size, interpolation=cv2.INTER_NEAREST) for m in test.ground_truth(i)))
+    return rendered, gts, gt_depth
+
+
+def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bool = True, log=print) -> dict:
+    from cloudstudio.io.synthetic import write_scene
+
+    scene_dir = work / name
+    if not (scene_dir / "gt.json").is_file():
+        write_scene(scene_dir, name, width=size[0], height=size[1], overwrite=True)
+    train = train_room(scene_dir, minutes, log=log)
+    by_scale = {s: _TimedNerfViews(scene_dir, s) for s in {NERF_SCALE} | ({r[0] for r in NERF_SWEEP} if sweep else set())}
+    main_views = by_scale[NERF_SCALE]
+    t = time.perf_counter()
+    tests = _nerf_test_views(scene_dir, main_views)
+    log(f"rendered {len(tests[0])} test views in {time.perf_counter() - t:.1f} s")
+    rec = {"scene": name, "depth_source": "nerf", "train": train,
+           **evaluate_nerf(scene_dir, main_views, NERF_VIEWS, *tests)}
+    if sweep:
+        rows = []
+        for scale, n in NERF_SWEEP:
+            v = by_scale[scale]
+            r = evaluate_nerf(scene_dir, v, n, *(tests if scale == NERF_SCALE else _nerf_test_views(scene_dir, v)))
+            rows.append({"render_scale": scale, "views_used": r["views_used"], "voxel": r["voxel"],
+                         "pq_scene": r["pq_scene"], "pq_scene_gt_test_depth": r["pq_scene_gt_test_depth"],
+                         "miou_stuff": r["miou_stuff"], "seconds": r["seconds"]})
+        rec["sweep"] = rows
+    return rec
 
 
 def run(name: str, work: Path, size: tuple[int, int] = DEFAULT_SIZE, n_views: int | None = None,
@@ -58,7 +188,7 @@ def run(name: str, work: Path, size: tuple[int, int] = DEFAULT_SIZE, n_views: in
     rec = {"scene": name, "depth_source": "ground-truth", **evaluate(scene_dir)}
     if sweep:
         rows = []
-        for voxel, views in ((0.05, None), (0.03, None), (0.02, None), (None, 8), (None, 16)):
+        for voxel, views in GT_SWEEP:
             r = evaluate(scene_dir, voxel, views)
             rows.append({"voxel": r["voxel"], "views_used": r["views_used"], "pq_scene": r["pq_scene"],
                          "miou_stuff": r["miou_stuff"], "seconds": r["seconds"]})
@@ -67,31 +197,48 @@ def run(name: str, work: Path, size: tuple[int, int] = DEFAULT_SIZE, n_views: in
 
 
 def print_table(rec: dict) -> None:
+    from cloudstudio.segmentation.scene import CLASS_NAMES
+
+    extra = f", render scale {rec['render_scale']}" if "render_scale" in rec else ""
     print(f"scene {rec['scene']} (depth: {rec['depth_source']}): PQ^scene {rec['pq_scene']:.3f}  "
           f"SQ {rec['sq']:.3f}  RQ {rec['rq']:.3f}  mIoU {rec['miou']:.3f}  mIoU stuff {rec['miou_stuff']:.3f}  "
-          f"{rec['seconds']:.1f} s  (voxel {rec['voxel']:.3f} m, {rec['views_used']} views)")
+          f"{rec['seconds']:.1f} s  (voxel {rec['voxel']:.3f} m, {rec['views_used']} views{extra})")
+    if "pq_scene_gt_test_depth" in rec:
+        print(f"  with ground-truth test depth: PQ^scene {rec['pq_scene_gt_test_depth']:.3f}; training {rec['train']}")
     print(f"{'class':>8} {'PQ':>6} {'IoU':>6} {'TP':>3} {'FP':>3} {'FN':>3}")
-    from cloudstudio.segmentation.scene import CLASS_NAMES
     for c, v in rec["per_class"].items():
         print(f"{CLASS_NAMES.get(int(c), c):>8} {v.get('pq', float('nan')):6.3f} {v.get('iou', float('nan')):6.3f} "
               f"{v.get('tp', 0):3d} {v.get('fp', 0):3d} {v.get('fn', 0):3d}")
     if rec.get("sweep"):
-        print(f"{'voxel m':>8} {'views':>6} {'PQ^scene':>9} {'mIoU st':>8} {'seconds':>8}")
+        knob = "scale" if rec["depth_source"] == "nerf" else "voxel m"
+        print(f"{knob:>8} {'views':>6} {'PQ^scene':>9} {'mIoU st':>8} {'seconds':>8}")
         for r in rec["sweep"]:
-            print(f"{r['voxel']:8.3f} {r['views_used']:6d} {r['pq_scene']:9.3f} {r['miou_stuff']:8.3f} {r['seconds']:8.1f}")
+            k = r["render_scale"] if rec["depth_source"] == "nerf" else r["voxel"]
+            print(f"{k:8.3f} {r['views_used']:6d} {r['pq_scene']:9.3f} {r['miou_stuff']:8.3f} {r['seconds']:8.1f}")
 
 
 def main(args) -> int:
+    source = getattr(args, "source", "gt")
     work = Path(args.work) if getattr(args, "work", None) else Path(tempfile.mkdtemp(prefix="cloudstudio-bench-pan-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
-        rec = run(args.scene, work, sweep=not getattr(args, "no_sweep", False))
+        if source == "nerf":
+            import torch
+
+            torch.set_num_threads(min(2, torch.get_num_threads()))  # a shared 2-core machine
+            rec = run_nerf(args.scene, work, args.minutes, sweep=not getattr(args, "no_sweep", False),
+                           log=lambda m: print(m, file=sys.stderr, flush=True))
+        else:
+            rec = run(args.scene, work, sweep=not getattr(args, "no_sweep", False))
     finally:
         if not getattr(args, "work", None):
             shutil.rmtree(work, ignore_errors=True)
+    load = Path("/proc/loadavg")
+    rec["loadavg"] = load.read_text().split()[:3] if load.is_file() else []  # a shared machine
     print_table(rec)
+    suffix = "-nerf" if source == "nerf" else ""
     path = (Path(args.json) if getattr(args, "json", None)
-            else Path(__file__).resolve().parent / "results" / f"panoptic-{args.scene}.json")
+            else Path(__file__).resolve().parent / "results" / f"panoptic-{args.scene}{suffix}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rec, indent=2, default=float) + "\n")
     print(f"wrote {path}", file=sys.stderr)

@@ -4,9 +4,10 @@
 to cli.py's bench suites. Each sets ``func`` (parsed Namespace -> exit status). Heavy imports
 (open3d, cv2) happen inside the commands so `--help` stays instant.
 
-segment: for now PROJECT must be a synthetic scene folder (it has gt.json), whose ground-truth
-depth is fused; projects with a trained radiance field need the rendered-depth source, which is
-not wired yet and says so. Labels are written to PROJECT/labels/.
+segment: PROJECT with a trained radiance field (PROJECT/model) is segmented from depth and colour
+RENDERED from the field (segmentation.nerf_source; --scale and --max-views set the speed), with
+one progress line per rendered view on stderr; a synthetic scene folder (it holds gt.json) may
+instead fuse its ground-truth depth with --gt-depth. Labels are written to PROJECT/labels/.
 """
 
 from __future__ import annotations
@@ -14,15 +15,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+DEFAULT_SCALE, DEFAULT_VIEWS = 0.4, 12  # rendered depth: measured by `bench panoptic --source nerf`
+
 
 def add_parsers(sub) -> None:
     """Add `segment` to an argparse subparsers object."""
     p = sub.add_parser("segment", help="3D-consistent panoptic labels (floor, walls, objects) of a project",
                        description="Fuse depth into a surface, find floor/walls/ceiling and objects, and "
                        "save labels that are the same in every view under PROJECT/labels/.")
-    p.add_argument("project", help="project folder (for now: a synthetic scene folder from `cloudstudio synth`)")
+    p.add_argument("project", help="trained project folder (or a synthetic scene folder with --gt-depth)")
+    p.add_argument("--gt-depth", action="store_true",
+                   help="fuse the ground-truth depth of a synthetic scene folder instead of rendering")
+    p.add_argument("--scale", type=float, default=None,
+                   help=f"render at this fraction of the capture size (default {DEFAULT_SCALE})")
+    p.add_argument("--max-views", type=int, default=None,
+                   help=f"use at most this many views (default {DEFAULT_VIEWS} rendered, all with --gt-depth)")
     p.add_argument("--voxel", type=float, default=None, help="TSDF voxel size in scene units (default: from the extent)")
-    p.add_argument("--max-views", type=int, default=None, help="use at most this many views (faster)")
+    p.add_argument("--no-split", action="store_true", help="do not split objects along 2D boundaries")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="rendering device")
     p.set_defaults(func=cmd_segment)
 
 
@@ -32,30 +42,78 @@ def add_bench_parser(bsub) -> None:
     b.add_argument("--scene", required=True, help="room-<layout>-<seed>, demo or bench-room")
     b.add_argument("--json", help="write the figures to this JSON file")
     b.add_argument("--work", default=None, help="keep the rendered scene here (default: a temp folder)")
+    b.add_argument("--source", choices=("gt", "nerf"), default="gt",
+                   help="gt: fuse ground-truth depth; nerf: train the room, then fuse rendered depth")
+    b.add_argument("--minutes", type=float, default=3.0,
+                   help="--source nerf: training budget in minutes (cpu-fast; a model in --work is resumed)")
     b.add_argument("--no-sweep", action="store_true", help="skip the speed-vs-error table")
     b.set_defaults(func=cmd_bench_panoptic)
 
+    r = bsub.add_parser("panoptic-real", help="the main object of a real capture (cup, beer, figurine) apart "
+                        "from its support: masks of two views and what can be measured without ground truth")
+    r.add_argument("--capture", choices=("cup", "beer", "figurine", "all"), default="all")
+    r.add_argument("--work", required=True, help="projects are imported and trained here (reused on a rerun)")
+    r.add_argument("--minutes", type=float, default=3.0, help="training budget per capture (cpu-fast)")
+    r.add_argument("--image-scale", type=float, default=0.25, help="train on images resized by this factor")
+    r.set_defaults(func=cmd_bench_panoptic_real)
+
+
+def _source(args: argparse.Namespace, project: Path):
+    """The depth source `segment` fuses (see the module docstring)."""
+    import sys
+
+    from cloudstudio.io.errors import InputError
+    from cloudstudio.nerf import checkpoint as ckpt
+
+    if args.gt_depth:
+        from cloudstudio.segmentation.fusion import SyntheticDepthSource
+
+        return SyntheticDepthSource(project, "train", max_views=args.max_views)
+    if not ckpt.has_checkpoint(project / "model"):
+        hint = (" or pass --gt-depth to fuse its ground-truth depth" if (project / "gt.json").is_file() else "")
+        raise InputError(f"'{project}' has no trained radiance field (no checkpoint in {project / 'model'}).",
+                         f"Train it first (cloudstudio train {project} --preset cpu-fast){hint}.")
+    from cloudstudio.segmentation.nerf_source import NerfDepthSource
+
+    progress = lambda k, n: print(f"\rRendering depth: view {k}/{n}", end="\n" if k == n else "",
+                                  file=sys.stderr, flush=True)
+    return NerfDepthSource(project, scale=args.scale or DEFAULT_SCALE, max_views=args.max_views or DEFAULT_VIEWS,
+                           on_view=progress, device=args.device)
+
 
 def cmd_segment(args: argparse.Namespace) -> int:
-    from cloudstudio.io.errors import InputError
-    from cloudstudio.segmentation.fusion import FusionConfig, SyntheticDepthSource
-    from cloudstudio.segmentation.pipeline import SegmentConfig, segment
+    import sys
+    import time
+
+    from cloudstudio.segmentation.fusion import FusionConfig
+    from cloudstudio.segmentation.pipeline import SegmentConfig, rendered_depth_config, segment
+    from cloudstudio.segmentation.split2d import Split2DConfig
 
     project = Path(args.project)
-    if not (project / "gt.json").is_file():
-        raise InputError(f"'{project}' has no depth to segment yet.",
-                         "Segmenting a trained project (rendered depth) is not available yet; "
-                         "pass a synthetic scene folder written by `cloudstudio synth`.")
-    src = SyntheticDepthSource(project, "train", max_views=args.max_views)
-    scene, times = segment(src, src.c2w[src.indices], SegmentConfig(fusion=FusionConfig(voxel=args.voxel)))
+    if not args.gt_depth:
+        import torch
+
+        torch.set_num_threads(min(2, torch.get_num_threads()))  # leave the other cores alone
+    t0 = time.perf_counter()
+    src = _source(args, project)
+    base = SegmentConfig() if args.gt_depth else rendered_depth_config()
+    cfg = SegmentConfig(FusionConfig(voxel=args.voxel), base.stuff, base.things, Split2DConfig(enabled=not args.no_split))
+    print("Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
+    scene, times = segment(src, src.c2w[src.indices], cfg)
     out = scene.save(project)
     for s in sorted(scene.segments.values(), key=lambda s: s.id):
         print(f"{s.id:4d}  {s.name}")
-    print(f"{len(scene)} segments in {sum(times.values()):.1f} s; labels written to {out}")
+    print(f"{len(scene)} segments in {time.perf_counter() - t0:.1f} s; labels written to {out}")
     return 0
 
 
 def cmd_bench_panoptic(args: argparse.Namespace) -> int:
     from cloudstudio.bench.panoptic import main
+
+    return main(args)
+
+
+def cmd_bench_panoptic_real(args: argparse.Namespace) -> int:
+    from cloudstudio.bench.panoptic_real import main
 
     return main(args)

@@ -5,8 +5,8 @@ Conventions (cloudstudio.io.cameras): c2w (4, 4) float64 camera-to-world with Op
 synthetic rooms) along camera +z, 0 = no hit; rgb (H, W, 3) uint8.
 
 A :class:`DepthSource` is anything whose ``views()`` yields ``(rgb, depth, intrinsics, c2w)``.
-:class:`SyntheticDepthSource` reads a synthetic room's ground-truth depth; the radiance field
-will add a second source (rendered expected ray termination) without this module changing.
+:class:`SyntheticDepthSource` reads a synthetic room's ground-truth depth;
+segmentation.nerf_source.NerfDepthSource renders it from a trained radiance field.
 
 Fusion uses Open3D's ScalableTSDFVolume (sparse voxel blocks, so a whole room costs only its
 surface). The voxel size follows the scene extent (``voxel_for_extent``) so a bigger room does not
@@ -95,6 +95,7 @@ class FusionConfig:
     voxel_fraction: float = 1 / 200  # of the scene's largest extent: 5 m room -> 2.5 cm
     trunc_voxels: float = 4.0
     depth_max: float = 20.0
+    despeckle_rel: float | None = 0.05  # drop depth pixels with < 2 of 8 neighbours within 5 %
 
 
 @dataclass
@@ -123,6 +124,23 @@ def _scene_extent(views: list[View], stride: int = 8) -> float:
     return float(np.max(hi - lo))
 
 
+def despeckle(depth: np.ndarray, rel: float = 0.05, min_agree: int = 2) -> np.ndarray:
+    """Depth (H,W) with isolated pixels set to 0: those with fewer than ``min_agree`` of their 8
+    neighbours within ``rel`` (relative) of their own depth. A floater of a briefly trained
+    field or a lone wrong pixel has none; a 1-pixel-wide pole still has its two along the pole,
+    so thin structures survive (a median filter would erase them)."""
+    d = np.asarray(depth, np.float32)
+    pad = np.pad(d, 1, mode="constant")
+    h, w = d.shape
+    agree = np.zeros(d.shape, np.int8)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                nb = pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+                agree += (np.abs(nb - d) <= rel * d) & (nb > 0)
+    return np.where((d > 0) & (agree >= min_agree), d, 0).astype(np.float32)
+
+
 def backproject(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, stride: int = 1) -> np.ndarray:
     """World points (M,3) of the pixel centres with depth > 0 on a ``stride`` grid (row-major)."""
     v, u = np.mgrid[stride // 2:depth.shape[0]:stride, stride // 2:depth.shape[1]:stride]
@@ -148,6 +166,8 @@ def fuse(source: DepthSource, config: FusionConfig = FusionConfig()) -> SurfaceC
         voxel_length=voxel, sdf_trunc=config.trunc_voxels * voxel,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
     for rgb, depth, intr, c2w in views:
+        if config.despeckle_rel is not None:
+            depth = despeckle(np.where(np.isfinite(depth), depth, 0), config.despeckle_rel)
         _integrate(o3d, vol, rgb, depth, intr, c2w, config.depth_max)
     pcd = vol.extract_point_cloud()
     pts = np.asarray(pcd.points, float)

@@ -1,10 +1,16 @@
-"""The geometry-first panoptic pipeline: depth source -> TSDF surface -> stuff -> things -> scene.
+"""The geometry-first panoptic pipeline: depth source -> TSDF surface -> stuff -> things -> 2D-boundary
+split -> scene.
 
 ``segment(source, c2w, config)`` runs DESIGN §5 steps 1-4 and returns a PanopticScene whose label
 field gives the panoptic mask of any view. ``c2w`` (N,4,4) are the cameras used for gravity and for
 deciding which side of a plane is free space (the source's own views are the natural choice).
-Segment ids: stuff planes first (floor, ceiling, walls), then things by decreasing size.
-"""
+The source's views are read once and kept (fusion and the split both use them): a ground-truth
+source (segmentation.fusion) or rendered depth (segmentation.nerf_source) alike.
+Things come from voxel components (segmentation.things) and are then split where 2D segment
+boundaries agree across views (segmentation.split2d: two touching pieces of furniture), each
+part classified anew. Segment ids: stuff planes first (floor, ceiling, walls), then things by
+decreasing size. Sizes are metric (rooms); object-centred captures of unknown scale use
+segmentation.object_centric instead."""
 
 from __future__ import annotations
 
@@ -13,11 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cloudstudio.segmentation.fusion import DepthSource, FusionConfig, fuse
+from cloudstudio.segmentation.fusion import DepthSource, FusionConfig, View, fuse
 from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import CLASS_NAMES, PanopticScene, Segment, colour_for
+from cloudstudio.segmentation.split2d import Split2DConfig, split_by_2d_boundaries
 from cloudstudio.segmentation.stuff import FLOOR, StuffConfig, classify_stuff
-from cloudstudio.segmentation.things import ThingsConfig, segment_things
+from cloudstudio.segmentation.things import Thing, ThingsConfig, _frame, classify, segment_things
 
 
 @dataclass(frozen=True)
@@ -25,13 +32,38 @@ class SegmentConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     stuff: StuffConfig = field(default_factory=StuffConfig)
     things: ThingsConfig = field(default_factory=ThingsConfig)
+    split: Split2DConfig = field(default_factory=Split2DConfig)
 
 
-def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig = SegmentConfig()
+def rendered_depth_config() -> SegmentConfig:
+    """The settings for depth rendered from a radiance field (measured on room-touching-0 with a
+    14-minute cpu-fast field): its floor has a ghost layer up to ~20 cm too deep and floaters, so
+    what lies within 25 cm behind a boundary is that boundary, up to 5 % of the points may lie
+    farther behind it, stuff takes points within 2 voxels, and a thing needs 120 voxels
+    (floaters are smaller)."""
+    return SegmentConfig(stuff=StuffConfig(behind_fraction=0.05, assign_voxels=2.0, ghost_m=0.25),
+                         things=ThingsConfig(min_voxels=120))
+
+
+class _Views:
+    """The views of a source, read once (fusion and the 2D-boundary split both walk them)."""
+
+    def __init__(self, views: list[View]) -> None:
+        self._views = views
+
+    def views(self):
+        return iter(self._views)
+
+
+def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None = None
             ) -> tuple[PanopticScene, dict[str, float]]:
-    """-> (PanopticScene, {stage: seconds}) for the views of ``source``."""
+    """-> (PanopticScene, {stage: seconds}) for the views of ``source``. ``config`` None: the
+    defaults, or ``rendered_depth_config()`` for a source that says ``rendered_depth = True``."""
+    if config is None:
+        config = rendered_depth_config() if getattr(source, "rendered_depth", False) else SegmentConfig()
     t = {"start": time.perf_counter()}
-    cloud = fuse(source, config.fusion)
+    views = list(source.views())
+    cloud = fuse(_Views(views), config.fusion)
     t["fusion"] = time.perf_counter()
     st = classify_stuff(cloud, c2w, config.stuff)
     t["stuff"] = time.perf_counter()
@@ -41,6 +73,8 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig = Segmen
     rest = np.flatnonzero((st.label == 0) & ~st.outside)
     things = segment_things(cloud.points[rest], cloud.normals[rest], st.up, floor_h, cloud.voxel, config.things)
     t["things"] = time.perf_counter()
+    things = _split_things(things, cloud, rest, st.up, floor_h, views, config)
+    t["split2d"] = time.perf_counter()
     seg = np.zeros(len(cloud), np.int32)
     segments = []
     for k, p in enumerate(st.planes):
@@ -54,5 +88,26 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig = Segmen
         counts[th.cls] = counts.get(th.cls, 0) + 1
         segments.append(Segment(sid, th.cls, f"{CLASS_NAMES[th.cls]}_{counts[th.cls]}", colour_for(sid)))
     scene = PanopticScene(LabelField(cloud.points, seg, cloud.voxel), segments, st.up)
-    times = {"fusion": t["fusion"] - t["start"], "stuff": t["stuff"] - t["fusion"], "things": t["things"] - t["stuff"]}
+    times = {"fusion": t["fusion"] - t["start"], "stuff": t["stuff"] - t["fusion"],
+             "things": t["things"] - t["stuff"], "split2d": t["split2d"] - t["things"]}
     return scene, times
+
+
+def _split_things(things: list[Thing], cloud, rest: np.ndarray, up: np.ndarray, floor_h: float,
+                  views: list[View], config: SegmentConfig) -> list[Thing]:
+    """Things split where 2D boundaries agree across views (split2d), each part classified anew."""
+    if not config.split.enabled or not things:
+        return things
+    parts = split_by_2d_boundaries([th.indices for th in things], cloud.points[rest], cloud.colors[rest],
+                                   views, cloud.voxel, config.split)
+    if len(parts) == len(things):
+        return things
+    R = _frame(np.asarray(up, float))
+    local = cloud.points[rest] @ R.T
+    local[:, 2] -= floor_h
+    facing_up = cloud.normals[rest] @ R[2] > config.things.up_normal
+    out = []
+    for g in parts:
+        z = local[g, 2]
+        out.append(Thing(g, classify(local[g], facing_up[g], cloud.voxel), float(z.min()), float(z.max())))
+    return out

@@ -9,6 +9,19 @@ On disk (PROJECT/labels/, no pickle): ``segments.json`` {"format", "version", "v
 "segments": [{id, class, class_name, name, colour [r,g,b] 0-255, visible, thing}]} and
 ``field.npz`` {points (M,3) float32 world, segment (M,) int32}. Writes are atomic.
 Thread affinity: not thread-safe; call from one thread (the editor's worker or main thread).
+
+Editor hooks (what the editor's panels call; none needs a GUI):
+- ``PanopticScene.load(PROJECT)`` / ``save(PROJECT)``: labels survive reopening, including every
+  rename, merge, split and hide (ids never change meaning once given);
+- ``objects()``: the object list, one dict per segment (id, name, class, class_name, colour
+  0-255, visible, thing, points) in id order;
+- ``pick(depth, intr, c2w, u, v)``: the segment under pixel (u, v) of any view (click to select:
+  depth pick -> 3D point -> nearest label); ``mask(id, ...)``, ``panoptic_mask(...)`` and
+  ``colour_map(...)`` (H,W,3 uint8, hidden segments and void black) give any view's masks.
+  ``depth`` is z-depth; pass ``ray_distance=True`` with nerf.render_api.render_view's depth
+  (distance along the ray) and it is converted (segmentation.nerf_source.ray_to_z_depth);
+- ``rename``, ``hide``, ``merge``, ``split``, ``bbox``, ``points``: the edits and the geometry an
+  export or a gizmo needs.
 """
 
 from __future__ import annotations
@@ -38,6 +51,14 @@ class Segment:
     @property
     def thing(self) -> bool:
         return self.cls not in STUFF_CLASSES
+
+
+def _z_depth(depth: np.ndarray, intr: Intrinsics, ray_distance: bool) -> np.ndarray:
+    if not ray_distance:
+        return depth
+    from cloudstudio.segmentation.nerf_source import ray_to_z_depth
+
+    return ray_to_z_depth(depth, intr)
 
 
 def colour_for(seg_id: int) -> tuple[int, int, int]:
@@ -81,8 +102,27 @@ class PanopticScene:
         p = self.points(seg_id)
         return np.stack([p.min(0), p.max(0)]) if len(p) else np.zeros((2, 3))
 
-    def pick(self, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, u: float, v: float) -> int:
+    def objects(self) -> list[dict]:
+        """The object list (see the module docstring), in id order."""
+        counts = np.bincount(self.field.segment[self.field.segment > 0], minlength=max(self.segments, default=0) + 1)
+        return [{"id": s.id, "name": s.name, "class": s.cls, "class_name": CLASS_NAMES.get(s.cls, "?"),
+                 "colour": tuple(s.colour), "visible": s.visible, "thing": s.thing, "points": int(counts[s.id])}
+                for s in sorted(self.segments.values(), key=lambda s: s.id)]
+
+    def colour_map(self, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, ray_distance: bool = False
+                   ) -> np.ndarray:
+        """(H,W,3) uint8 segment colours of a view; void and hidden segments are black."""
+        seg = self.field.segment_map(_z_depth(depth, intr, ray_distance), intr, c2w)
+        pal = np.zeros((max(self.segments, default=0) + 1, 3), np.uint8)
+        for s in self.segments.values():
+            if s.visible:
+                pal[s.id] = s.colour
+        return pal[np.clip(seg, 0, len(pal) - 1)]
+
+    def pick(self, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, u: float, v: float,
+             ray_distance: bool = False) -> int:
         """Segment id under pixel (u, v) (pixel coordinates, corner convention) or 0 if none."""
+        depth = _z_depth(depth, intr, ray_distance)
         col, row = int(np.floor(u)), int(np.floor(v))
         if not (0 <= row < depth.shape[0] and 0 <= col < depth.shape[1]) or not depth[row, col] > 0:
             return 0
@@ -91,14 +131,16 @@ class PanopticScene:
         world = np.asarray(c2w)[:3, :3] @ cam + np.asarray(c2w)[:3, 3]
         return int(self.field.lookup(world[None])[0])
 
-    def mask(self, seg_id: int, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray) -> np.ndarray:
+    def mask(self, seg_id: int, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray,
+             ray_distance: bool = False) -> np.ndarray:
         """(H,W) bool mask of a segment in a view with expected depth ``depth``."""
         self.segment(seg_id)
-        return self.field.segment_map(depth, intr, c2w) == seg_id
+        return self.field.segment_map(_z_depth(depth, intr, ray_distance), intr, c2w) == seg_id
 
-    def panoptic_mask(self, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def panoptic_mask(self, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray,
+                      ray_distance: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """(semantic (H,W) uint8, instance (H,W) uint16) of a view (stuff -> instance 0)."""
-        return self.field.panoptic_mask(depth, intr, c2w)
+        return self.field.panoptic_mask(_z_depth(depth, intr, ray_distance), intr, c2w)
 
     # ---------------------------------------------------------------- edits
     def rename(self, seg_id: int, name: str, cls: int | None = None) -> None:

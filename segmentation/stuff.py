@@ -8,8 +8,10 @@ of the plane each stuff point belongs to (-1 for non-stuff).
 Rules (why each is there):
 - up starts from the cameras (io.dataset.estimate_up: people hold phones level) and is replaced
   by the normal of the largest near-horizontal plane, which is far more precise;
-- a plane is *stuff* only if it bounds the scene: almost no surface lies behind it (seen from
-  the cameras). A shelf front or a sofa side is large and vertical but has a wall behind it;
+- a plane is *stuff* only if it bounds the scene: almost no surface lies more than ``ghost_m``
+  behind it (seen from the cameras). A shelf front or a sofa side is large and vertical but has
+  a wall behind it; what lies within ``ghost_m`` behind a boundary is that boundary seen too deep
+  (rendered depth puts a ghost layer a few cm under a floor) and takes its label;
 - floor: the lowest horizontal boundary plane at least ``floor_below_camera`` under the mean
   camera height (a table top seen from above is a horizontal boundary of its own view cone, but
   it is only ~0.7 m under the eyes); ceiling: the highest one above the cameras; walls: vertical
@@ -40,6 +42,9 @@ class StuffConfig:
     min_plane_m2: float = 0.6          # smaller planes are furniture faces, not room boundaries
     angle_deg: float = 12.0            # horizontal / vertical tolerance
     behind_fraction: float = 0.01      # at most this fraction of all points may lie behind a boundary
+    ghost_m: float = 0.0               # ... farther than this (or 3 inlier distances) behind it;
+                                       # nearer is the surface itself seen too deep (rendered depth:
+                                       # 0.25, see pipeline.rendered_depth_config; exact depth: 0)
     floor_below_camera_m: float = 1.0
     normal_agree: float = 0.5          # |cos| between point normal and plane normal to join it
 
@@ -123,7 +128,7 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
         side = np.sign(np.mean(centres @ n + d)) or 1.0
         n, d = n * side, d * side  # towards the cameras
         area = len(inl) * cloud.voxel ** 2
-        behind = np.mean(cloud.points @ n + d < -3 * thresh)
+        behind = np.mean(cloud.points @ n + d < -max(3 * thresh, cfg.ghost_m))
         if area < cfg.min_plane_m2 or behind > cfg.behind_fraction:
             continue
         c = float(n @ up)
@@ -145,6 +150,9 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
         res.plane_index[take] = k
         best[take] = dist[take]
         res.outside |= cloud.points @ n + d < -thresh
+        if cfg.ghost_m > 0:  # the boundary's own surface, seen too deep
+            ghost = (cloud.points @ n + d < 0) & (cloud.points @ n + d > -cfg.ghost_m) & (res.label == 0)
+            res.label[ghost], res.plane_index[ghost] = cls, k
         name = {FLOOR: "floor", CEILING: "ceiling"}.get(cls, f"wall_{sum(c[0] == WALL for c in cands[:k]) + 1}")
         res.planes.append(Plane(n, d, cls, name, area))
     res.outside &= res.label == 0
@@ -152,12 +160,14 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
 
 
 def _one_floor_one_ceiling(cands: list) -> list:
-    """Keep the lowest floor and the highest ceiling (a second horizontal boundary is furniture)."""
+    """Keep one floor and one ceiling: the largest candidate (every candidate is already a boundary
+    at least ``floor_below_camera_m`` under the eyes, so the others are the same surface seen as a
+    second layer, as rendered depth a few cm off in some views gives, or low furniture)."""
     floors = [c for c in cands if c[0] == FLOOR]
     ceils = [c for c in cands if c[0] == CEILING]
     keep = [c for c in cands if c[0] == WALL]
     if floors:
-        keep.insert(0, min(floors, key=lambda c: c[4]))
+        keep.insert(0, max(floors, key=lambda c: c[3]))
     if ceils:
-        keep.insert(1 if floors else 0, max(ceils, key=lambda c: c[4]))
+        keep.insert(1 if floors else 0, max(ceils, key=lambda c: c[3]))
     return keep

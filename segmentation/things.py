@@ -17,7 +17,7 @@ Steps (each rule says why):
 4. tiny components are dropped;
 5. class by rules measured on the synthetic furniture (io.synthetic_layouts): standing on
    something -> object; tall and thin -> lamp; tall -> shelf; a top face covering most of the
-   footprint -> table; long -> sofa; knee-to-chest high -> chair; else object.
+   footprint's cells -> table; long -> sofa; knee-to-chest high -> chair; else object.
 """
 
 from __future__ import annotations
@@ -34,6 +34,8 @@ class ThingsConfig:
     """Sizes in world units (metres) unless *_voxels."""
 
     min_voxels: int = 30
+    min_crumb_points: int = 8    # smaller components are dropped before any rule looks at them
+    max_components: int = 400    # and beyond the largest this many (a room has tens of parts)
     min_support_m2: float = 0.2
     max_object_h: float = 0.3
     inside_fraction: float = 0.9
@@ -83,7 +85,12 @@ def segment_things(points: np.ndarray, normals: np.ndarray, up: np.ndarray, floo
     local[:, 2] -= floor_h
     cells = np.floor(local / voxel).astype(np.int64)
     comp = _components(cells)
-    groups = [np.flatnonzero(comp == k) for k in range(comp.max() + 1)]
+    # crumbs (floaters of a briefly trained field, TSDF specks) go first: _merge_legs compares
+    # every pair of components, and thousands of specks would make that minutes instead of ms
+    order = np.argsort(comp, kind="stable")
+    bounds = np.flatnonzero(np.diff(comp[order])) + 1
+    groups = [g for g in np.split(order, bounds) if len(g) >= cfg.min_crumb_points]
+    groups = sorted(groups, key=len, reverse=True)[:cfg.max_components]
     groups = _merge_legs(groups, local, voxel, cfg)
     facing_up = normals @ R[2] > cfg.up_normal
     out: list[np.ndarray] = []
@@ -214,7 +221,10 @@ def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:
     if top < 0.35:
         return OBJECT
     top_up = local[facing_up & (z > top - 2 * voxel)]
-    cover = len({tuple(c) for c in np.floor(top_up[:, :2] / voxel).astype(int)}) * voxel ** 2 / max(short * long, 1e-6)
+    # the top face's share of the footprint's own cells (not of its bounding box: a sliver of a
+    # neighbour left on a split-off part would stretch the box and hide the table)
+    foot = len({tuple(c) for c in np.floor(local[:, :2] / voxel).astype(int)})
+    cover = len({tuple(c) for c in np.floor(top_up[:, :2] / voxel).astype(int)}) / max(foot, 1)
     if cover > 0.5:
         return TABLE
     if long >= 1.3:

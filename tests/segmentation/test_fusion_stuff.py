@@ -46,3 +46,21 @@ def test_gravity_refined_by_dominant_plane() -> None:
     cam_up = estimate_gravity(cloud, c2w[None], [])
     assert np.degrees(np.arccos(cam_up @ [0, 0, 1])) == pytest.approx(10, abs=1e-6)
     np.testing.assert_allclose(estimate_gravity(cloud, c2w[None], [floor]), [0, 0, 1])
+
+
+def test_despeckle_drops_lone_pixels_and_keeps_thin_poles() -> None:
+    from cloudstudio.segmentation.fusion import despeckle
+
+    d = np.full((9, 9), 3.0, np.float32)
+    d[4, 4] = 0.7      # a floater: none of its 8 neighbours is within 5 % of 0.7
+    d[:, 7] = 1.0      # a 1-pixel-wide pole in front of the wall: 2 neighbours along it agree
+    d[0, 0] = 0.0      # no hit stays no hit
+    out = despeckle(d, 0.05)
+    assert out[4, 4] == 0 and out[0, 0] == 0
+    # the pole keeps its inner pixels; its two end pixels have one neighbour along it (the image
+    # border is no hit) and go
+    assert np.all(out[1:8, 7] == 1.0) and out[0, 7] == 0 and out[8, 7] == 0 and out[4, 3] == 3.0
+    # the wall pixels round the floater still have 7 agreeing neighbours
+    wall = out[2:7, 1:6].copy()
+    wall[2, 3] = 3.0  # (4, 4): the floater
+    assert np.all(wall == 3.0)

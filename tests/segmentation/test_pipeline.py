@@ -97,3 +97,49 @@ def test_bench_record_keeps_its_keys(tmp_path) -> None:
     assert rec["depth_source"] == "ground-truth" and rec["scene"] == "room-chair_under_table-0"
     assert 0.0 <= rec["pq_scene"] <= 1.0 and rec["seconds"] > 0
     assert rec["pq_scene"] <= rec["sq"] + 1e-12  # PQ_c = SQ_c * RQ_c <= SQ_c for every class
+
+
+class NoisyDepth(SyntheticDepthSource):
+    """Ground-truth depth as a briefly trained field reports it: 1 % multiplicative noise, 3 % of
+    pixels thrown to random depths (floaters), 5 % missing (low accumulation); it says it is
+    rendered depth, so segment() uses the rendered-depth settings as for a NerfDepthSource."""
+
+    rendered_depth = True
+
+    def views(self):
+        rng = np.random.default_rng(0)
+        for rgb, depth, intr, c2w in super().views():
+            d = depth * (1 + 0.01 * rng.standard_normal(depth.shape))
+            r = rng.random(depth.shape)
+            d = np.where(r < 0.03, rng.uniform(0.2, 6.0, depth.shape), d)
+            yield rgb, np.where(r > 0.95, 0, d).astype(np.float32), intr, c2w
+
+
+@pytest.mark.slow
+def test_noisy_depth_gives_a_sane_scene(rooms) -> None:
+    src = NoisyDepth(rooms["room-table_top-0"])
+    src.indices = src.indices[::2]
+    scene = _run(src)
+    classes = [s.cls for s in scene.segments.values()]
+    # one floor and the walls are still found, the floaters do not become a crowd of objects
+    assert classes.count(FLOOR) == 1 and WALL in classes
+    assert len(scene.things()) <= 12 and np.all(np.isfinite(scene.field.points))
+
+
+def test_segment_command_gt_depth_and_untrained_project(rooms, capsys) -> None:
+    import argparse
+
+    from cloudstudio.io.errors import InputError
+    from cloudstudio.segmentation.cli_commands import add_parsers
+    from cloudstudio.segmentation.scene import PanopticScene
+
+    parser = argparse.ArgumentParser()
+    add_parsers(parser.add_subparsers())
+    root = rooms["room-empty-0"]
+    with pytest.raises(InputError, match="no trained radiance field"):
+        args = parser.parse_args(["segment", str(root)])
+        args.func(args)
+    args = parser.parse_args(["segment", str(root), "--gt-depth", "--max-views", "6"])
+    assert args.func(args) == 0
+    scene = PanopticScene.load(root)
+    assert any(s.name == "floor" for s in scene.segments.values()) and "labels written" in capsys.readouterr().out

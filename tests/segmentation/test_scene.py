@@ -94,3 +94,35 @@ def test_save_load_round_trip(tmp_path) -> None:
     (tmp_path / "labels" / "field.npz").write_bytes(b"broken")
     with pytest.raises(InputError):
         PanopticScene.load(tmp_path)
+
+
+def test_editor_hooks_object_list_colour_map_and_ray_depth() -> None:
+    sc, intr, c2w = _scene()
+    objs = sc.objects()
+    assert [o["id"] for o in objs] == [1, 2, 3] and objs[1]["name"] == "object_1"
+    assert objs[0]["thing"] is False and objs[1]["class_name"] == "object" and objs[2]["colour"] == (0, 255, 0)
+    assert sum(o["points"] for o in objs) == len(sc.field.points)
+    d = _depth(intr)
+    sc.hide(3)
+    cmap = sc.colour_map(d, intr, c2w)
+    assert tuple(cmap[15, 10]) == (255, 0, 0) and tuple(cmap[15, 30]) == (0, 0, 0)  # 3 is hidden
+    assert tuple(cmap[15, 5]) == (200, 200, 200)
+    # the same view as a radiance field reports it: distance along the ray = z / cos
+    v, u = np.mgrid[0:intr.height, 0:intr.width]
+    ray = d * np.sqrt(1 + ((u + 0.5 - intr.cx) / intr.fx) ** 2 + ((v + 0.5 - intr.cy) / intr.fy) ** 2)
+    assert sc.pick(ray, intr, c2w, 10, 15, ray_distance=True) == 2
+    for a, b in zip(sc.panoptic_mask(ray, intr, c2w, ray_distance=True), sc.panoptic_mask(d, intr, c2w)):
+        assert np.array_equal(a, b)
+
+
+def test_merge_split_rename_survive_save_and_reopen(tmp_path) -> None:
+    sc, intr, c2w = _scene()
+    sc.merge([2, 3])
+    ids = sc.split(2, plane=(np.array([1.0, 0, 0]), 0.0))
+    sc.rename(ids[1], "side table", cls=4)
+    sc.save(tmp_path)
+    back = PanopticScene.load(tmp_path)
+    assert sorted(back.segments) == sorted(sc.segments) == [1, 2, ids[1]]
+    assert back.segment(ids[1]).name == "side table" and back.segment(ids[1]).cls == 4
+    d = _depth(intr)
+    assert back.pick(d, intr, c2w, 30, 15) == ids[1] and back.pick(d, intr, c2w, 10, 15) == 2
