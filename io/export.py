@@ -127,6 +127,8 @@ def read_point_cloud(path: Path | str) -> dict[str, np.ndarray]:
         import trimesh
 
         cloud = trimesh.load(_io.BytesIO(data), file_type="ply", process=False)
+        if not hasattr(cloud, "vertices"):  # trimesh gives an empty Scene for a 0-vertex file
+            return {"points": np.zeros((0, 3), np.float32)}
         out = {"points": np.asarray(cloud.vertices, np.float32)}
         cols = getattr(getattr(cloud, "visual", None), "vertex_colors", None)
         if cols is not None and len(cols) == len(out["points"]):
