@@ -5,7 +5,9 @@
   and writing it with trimesh; the format follows the suffix (.obj, .ply, .glb).
 - ``flythrough_job(tm, cameras, path, ...)``: a job rendering the field along the capture path
   (cameras in capture order, ``frames_per_camera`` frames blended between neighbours' poses) and
-  writing an MP4 with OpenCV's mp4v codec, with progress per frame and Cancel.
+  writing an MP4 with OpenCV's mp4v codec, with progress per frame and Cancel;
+  ``viewpoints_flythrough_job(tm, views, intr0, path, ...)`` the same through the saved
+  viewpoints (editor.ui.viewpoints.interpolate_poses); both end in ``render_video_job``.
 - ``save_png(path, rgb)``: a screenshot, written atomically.
 
 Units and frames: capture coordinates, the io.cameras convention. Thread affinity: the jobs run
@@ -84,16 +86,41 @@ def interpolate_path(c2ws: np.ndarray, frames_per_camera: int) -> list[np.ndarra
     return out
 
 
+def _video_intrinsics(intr0, width: int):
+    """intr0 scaled to `width` px, height even (mp4v needs even sizes), keeping the aspect."""
+    scale = width / intr0.width
+    return intr0.without_distortion().scaled(scale, (2 * round(intr0.height * scale / 2)) / intr0.height)
+
+
 def flythrough_job(tm, cameras: Sequence, path: Path, width: int = 320, every: int = 1,
                    frames_per_camera: int = 2, fps: float = 12.0) -> Callable:
     """Job writing an MP4 along cameras[::every] at `width` px (height keeps the aspect)."""
     cams = list(cameras)[::max(1, every)]
     if not cams:
         raise InputError("The project has no cameras to fly along.", "Open a project with cameras first.")
-    intr0 = cams[0][0]
-    scale = width / intr0.width
-    intr = intr0.without_distortion().scaled(scale, (2 * round(intr0.height * scale / 2)) / intr0.height)
     poses = interpolate_path(np.stack([c for _, c in cams]), frames_per_camera)
+    return render_video_job(tm, _video_intrinsics(cams[0][0], width), poses, path, fps)
+
+
+def viewpoints_flythrough_job(tm, views: Sequence, intr0, path: Path, width: int = 320,
+                              frames_per_view: int = 12, fps: float = 12.0,
+                              centres: str = "catmull-rom") -> Callable:
+    """Job writing an MP4 through saved viewpoints (editor.ui.viewpoints: slerp rotations,
+    Catmull-Rom centres); the image has intr0's aspect and the first view's field of view."""
+    from cloudstudio.editor.ui.view_camera import intrinsics_from_fov
+    from cloudstudio.editor.ui.viewpoints import interpolate_poses
+    views = list(views)
+    if len(views) < 2:
+        raise InputError("There are fewer than two saved views to fly through.",
+                         'Press "Save this view" at two places or more, or fly along the capture path.')
+    size = _video_intrinsics(intr0, width)
+    intr = intrinsics_from_fov(size.width, size.height, views[0].fov_y_deg)
+    poses = list(interpolate_poses(np.stack([v.matrix() for v in views]), frames_per_view, centres))
+    return render_video_job(tm, intr, poses, path, fps)
+
+
+def render_video_job(tm, intr, poses: Sequence[np.ndarray], path: Path, fps: float = 12.0) -> Callable:
+    """Job rendering the field at each c2w of `poses` with `intr` into an MP4 (atomic rename)."""
 
     def job(ctx):
         import cv2

@@ -13,7 +13,11 @@ camera (spread over `seconds` at display rate); ``wait_field`` {level: "first"|"
 field image shows; ``wait_proxy`` until the proxy has been drawn a few frames; ``screenshot``
 {path}; ``select`` {u, v} (fractions of the viewport) pick an object; ``select_id`` {id};
 ``rename`` {name}; ``merge`` / ``split``; ``export`` {what: ply|mesh|png|mp4, path, width?}; ``language``
-{lang}; ``open`` {path}; ``quit``.
+{lang}; ``open`` {path}; ``quit``. Saved views and sessions: ``save_view``; export ``mp4`` with
+``along: "saved"`` flies through the saved views; ``camera`` records the viewport c2w (OpenCV
+axes, capture units); ``share`` until the session code shows (info ``code``); ``wait_viewers``
+{count}; ``join`` {code} until the first leader pose is shown; ``look_around`` {free};
+``stop_session``.
 
 Thread affinity: main thread (called from EditorWindow's loop).
 """
@@ -175,6 +179,8 @@ class ScriptRunner:
         panel.last_path = None
         if "width" in a:
             panel.video_width = int(a["width"])
+        if a["what"] == "mp4":
+            panel.video_path.selected_index = 1 if a.get("along") == "saved" else 0
         self.info["handle"] = panel.export(a["what"], Path(a["path"]) if "path" in a else None)
 
     def _poll_export(self, a) -> bool:
@@ -190,6 +196,45 @@ class ScriptRunner:
             self.info.pop("handle", None)
             self.info["path"] = str(self.editor.panels["export"].last_path)
         return done
+
+    def _start_save_view(self, a) -> None:
+        self.info["views"] = self.editor.panels["export"].save_view()
+
+    # ------------------------------------------------------------------ session
+    def _poll_camera(self, a) -> bool:
+        self.info["c2w"] = self.editor.view.current_c2w().tolist()
+        self.info["look_around"] = bool(self.editor.panels["session"].look_box.checked)
+        return True
+
+    def _start_share(self, a) -> None:
+        self.editor.panels["session"].share()
+
+    def _poll_share(self, a) -> bool:
+        panel = self.editor.panels["session"]
+        self.info["code"] = panel.code
+        return panel.code is not None or panel.role is None  # role None: it failed (a dialog)
+
+    def _poll_wait_viewers(self, a) -> bool:
+        panel = self.editor.panels["session"]
+        self.info["viewers"] = panel.viewers
+        return panel.viewers >= int(a.get("count", 1))
+
+    def _start_join(self, a) -> None:
+        self.editor.panels["session"].join(str(a["code"]))
+
+    def _poll_join(self, a) -> bool:
+        panel = self.editor.panels["session"]
+        self.info["poses"] = panel.poses_shown
+        return panel.poses_shown > 0 or panel.role is None
+
+    def _start_look_around(self, a) -> None:
+        self.editor.panels["session"].set_look_around(bool(a.get("free", True)))
+
+    def _start_stop_session(self, a) -> None:
+        self.editor.panels["session"].stop()
+
+    def _poll_stop_session(self, a) -> bool:
+        return self.editor.panels["session"].role is None
 
     def _start_language(self, a) -> None:
         self.editor.set_language(a["lang"])

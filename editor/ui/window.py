@@ -1,7 +1,7 @@
 """The editor window: the controller that wires state, jobs, the viewport and the panels.
 
 Layout: the SceneView fills the left; a scrollable column on the right holds one panel per
-file (jobs, project, train, objects, export, log). A menu bar (File / View / Language / Help)
+file (jobs, project, train, objects, export, session, log). A menu bar (File / View / Language / Help)
 is rebuilt on a language switch, since Open3D menu items cannot be re-labelled.
 
 Jobs: ``start_job(title_key, fn, on_done)`` runs fn in a JobRunner worker; the runner's events reach
@@ -31,7 +31,7 @@ from open3d.visualization import gui
 LOG = logging.getLogger("cloudstudio.editor")
 PANEL_WIDTH_EM = 22
 MENU = {"open_video": 1, "open_photos": 2, "open_project": 3, "open_demo": 4, "quit": 5,
-        "reset": 11, "cameras": 12, "lang_en": 21, "lang_es": 22, "log": 31}
+        "reset": 11, "cameras": 12, "save_view": 13, "lang_en": 21, "lang_es": 22, "log": 31}
 
 
 class GuiBridge:
@@ -86,11 +86,13 @@ class EditorWindow:
         from cloudstudio.editor.ui.log_panel import LogPanel
         from cloudstudio.editor.ui.objects_panel import ObjectsPanel
         from cloudstudio.editor.ui.project_panel import ProjectPanel
+        from cloudstudio.editor.ui.session_panel import SessionPanel
         from cloudstudio.editor.ui.train_panel import TrainPanel
         self.column = gui.ScrollableVert(0.5 * self.em, gui.Margins(0.5 * self.em, 0.5 * self.em,
                                                                      0.5 * self.em, 0.5 * self.em))
         self.panels = {"jobs": JobsPanel(self), "project": ProjectPanel(self), "train": TrainPanel(self),
-                       "objects": ObjectsPanel(self), "export": ExportPanel(self), "log": LogPanel(self)}
+                       "objects": ObjectsPanel(self), "export": ExportPanel(self),
+                       "session": SessionPanel(self), "log": LogPanel(self)}
         for panel in self.panels.values():
             self.column.add_child(panel.widget)
         # the view's status line heads the right column: a Label of its own under the viewport
@@ -111,6 +113,7 @@ class EditorWindow:
         view_menu = gui.Menu()
         view_menu.add_item(tr("menu.view.reset"), MENU["reset"])
         view_menu.add_item(tr("menu.view.show_cameras"), MENU["cameras"])
+        view_menu.add_item(tr("menu.view.save_view"), MENU["save_view"])
         view_menu.set_checked(MENU["cameras"], self.view.show_cameras)
         lang_menu = gui.Menu()
         for lang in i18n.LANGUAGES:
@@ -130,6 +133,7 @@ class EditorWindow:
                     MENU["open_demo"]: lambda: self.panels["project"].open_demo(),
                     MENU["quit"]: self.quit, MENU["reset"]: self.view.reset_view,
                     MENU["cameras"]: self._toggle_cameras,
+                    MENU["save_view"]: lambda: self.panels["export"].save_view(),
                     MENU["lang_en"]: lambda: self.set_language("en"),
                     MENU["lang_es"]: lambda: self.set_language("es"),
                     MENU["log"]: lambda: self.panels["log"].show()}
@@ -342,3 +346,4 @@ class EditorWindow:
             gui.Application.instance.run_one_tick()  # deliver the workers' last posts
         self.runner.cancel_all(max(0.0, timeout_s - (time.monotonic() - t0)))
         self.worker.close(2.0)
+        self.panels["session"].close(max(1.0, timeout_s - (time.monotonic() - t0)))
