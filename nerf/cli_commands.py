@@ -4,7 +4,8 @@
 taking the parsed Namespace and returning the exit status (0 done, 130 stopped by Ctrl-C after
 saving a checkpoint). Heavy imports (torch) happen inside the commands, so `--help` stays instant.
 
-train: resumes from PROJECT/model/checkpoint.pt when there is one (with the config it was started
+train: the preset defaults to cpu-fast on a CPU and nerfacto with CUDA; resumes from
+PROJECT/model/checkpoint.pt when there is one (with the config it was started
 with; --minutes, --max-steps and --device may change), unless --fresh. Ctrl-C asks the trainer to
 stop after the current step and save; a second Ctrl-C aborts at once (the last periodic checkpoint
 stays valid: every write is atomic).
@@ -28,7 +29,11 @@ def add_parsers(sub) -> None:
                        "PROJECT/model/; resumes from the last checkpoint after a crash, a kill or Ctrl-C.")
     p.add_argument("project", help="project folder (from `cloudstudio ingest` or `import`)")
     p.add_argument("--preset", choices=("nerfacto", "cpu-fast", "big"), default=None,
-                   help="model preset (default nerfacto; a resumed run keeps its own)")
+                   help="model preset (default: cpu-fast when training on a CPU, nerfacto with CUDA; "
+                   "a resumed run keeps its own)")
+    p.add_argument("--method", choices=("nerfacto", "depth-nerfacto"), default=None,
+                   help="nerfacto (default) or depth-nerfacto (sparse SfM depth as extra supervision); "
+                   "a resumed run keeps its own")
     p.add_argument("--minutes", type=float, default=None, help="training-time budget in minutes (total)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (total)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="default auto")
@@ -67,8 +72,12 @@ def _train_config(args: argparse.Namespace, model_dir: Path):
         if args.preset is not None and args.preset != cfg.preset:
             raise InputError(f"The model in '{model_dir}' was trained with --preset {cfg.preset}.",
                              f"Resume it without --preset, or pass --fresh to start over with {args.preset}.")
+        if getattr(args, "method", None) is not None and args.method != cfg.method:
+            raise InputError(f"The model in '{model_dir}' was trained with --method {cfg.method}.",
+                             f"Resume it without --method, or pass --fresh to start over with {args.method}.")
     else:
-        cfg = TrainConfig.for_preset(args.preset or "nerfacto")
+        cfg = TrainConfig.for_preset(args.preset or default_preset(args.device or "auto"),
+                                     getattr(args, "method", None) or "nerfacto")
         if args.seed is not None:
             cfg.seed = args.seed
         if args.image_scale is not None:
@@ -79,6 +88,12 @@ def _train_config(args: argparse.Namespace, model_dir: Path):
     if args.no_early_stop:
         cfg.early_stop = False
     return cfg
+
+
+def default_preset(device: str) -> str:
+    """cpu-fast when training runs on a CPU, nerfacto on a CUDA GPU."""
+    from cloudstudio.nerf.trainer import resolve_device
+    return "nerfacto" if resolve_device(device).type == "cuda" else "cpu-fast"
 
 
 def build_trainer(project: Path, cfg, control=None):
@@ -181,6 +196,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     trainer = build_trainer(project, cfg, TrainControl())
     resumed = trainer.resume()
     print(f"{'Resuming at step ' + str(trainer.step_count) if resumed else 'Starting'}: preset {cfg.preset}, "
+          f"method {cfg.method}, scene fit {trainer.fit.reasons or 'nerfacto defaults'}, "
           f"{len(trainer.train_data)} training views, device {trainer.device}", file=sys.stderr)
     # a bare dataset folder (transforms.json) has no project.json: no stage record, no log
     proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None

@@ -90,10 +90,61 @@ class SamplerConfig:
 
 @dataclass
 class LossConfig:
-    """Loss multipliers (the RGB loss is plain MSE with weight 1)."""
+    """Loss multipliers (the RGB loss is plain MSE with weight 1).
+
+    The depth terms are depth-nerfacto's (nerfstudio 1.1.5 DepthNerfactoModelConfig: DS-NeRF loss
+    on every level's weights against sparse SfM depth); ``depth_loss_mult`` 0 is plain nerfacto,
+    ``method="depth-nerfacto"`` sets it to DEPTH_NERFACTO_LOSS_MULT. ``depth_sigma`` is in model
+    units (nerfstudio's, whose scenes are normalised like ours)."""
 
     interlevel_loss_mult: float = 1.0
     distortion_loss_mult: float = 0.002
+    depth_loss_mult: float = 0.0
+    depth_sigma: float = 0.01
+
+
+DEPTH_NERFACTO_LOSS_MULT = 1e-3
+METHODS = ("nerfacto", "depth-nerfacto")
+
+
+@dataclass
+class SceneFitConfig:
+    """Model only what the scene needs (DESIGN section 4), decided per scene by nerf/scenefit.py.
+
+    The defaults are nerfacto's own behaviour (contraction, fixed resolution, appearance embedding
+    and pose refinement on), so ``preset("nerfacto")`` stays nerfstudio's; "auto" decides from the
+    data and the decision (with its reason) is recorded in the checkpoint and its summary.
+    bounds: "contract" (nerfacto: L-inf contraction, near/far planes), "aabb" (the grid spans the
+    scene's box from SfM points and cameras, padded by ``aabb_padding`` of its size on each side;
+    no contraction; rays clipped to the box), "auto" (aabb when the cameras lie inside the box of
+    the points: an inside-out capture such as a room; else contract).
+    max_res: "fixed" (the grid config's), "footprint" (finest cell = the pixel footprint at the
+    median camera-to-point distance, clipped to [4 * base_res, field.grid.max_res]).
+    appearance / pose_refinement: "auto" turns them on when the capture needs them (exposure
+    varies between images / the SfM residual is high or unknown); see nerf/scenefit.py.
+    """
+
+    bounds: Literal["contract", "aabb", "auto"] = "contract"
+    aabb_padding: float = 0.05
+    max_res: Literal["fixed", "footprint"] = "fixed"
+    appearance: Literal["on", "off", "auto"] = "on"
+    pose_refinement: Literal["on", "off", "auto"] = "on"
+
+
+@dataclass
+class OccupancyConfig:
+    """Occupancy grid over the field's unit cube (nerf/occupancy.py): samples in cells whose
+    density stays below ``threshold`` (per model unit) are skipped in training and rendering.
+    Updated every ``update_every`` steps after ``warmup_steps`` (density of one jittered point in
+    ``cells_per_update`` random cells, max with the decayed old value)."""
+
+    enabled: bool = False
+    resolution: int = 64
+    threshold: float = 0.01
+    decay: float = 0.95
+    update_every: int = 16
+    warmup_steps: int = 256
+    cells_per_update: int = 1 << 16
 
 
 @dataclass
@@ -136,6 +187,8 @@ class NerfactoConfig:
     losses: LossConfig = _field(default_factory=LossConfig)
     optim: OptimConfig = _field(default_factory=OptimConfig)
     camera_opt: CameraOptConfig = _field(default_factory=CameraOptConfig)
+    fit: SceneFitConfig = _field(default_factory=SceneFitConfig)
+    occupancy: OccupancyConfig = _field(default_factory=OccupancyConfig)
     near_plane: float = 0.05
     far_plane: float = 1000.0
     background_color: Literal["last_sample", "black", "white", "random"] = "last_sample"
@@ -213,13 +266,42 @@ def _big() -> NerfactoConfig:
 
 
 def _cpu_fast() -> NerfactoConfig:
-    """PLACEHOLDER values, TO BE CHOSEN BY MEASUREMENT (bench nerf on this CPU); not tuned yet."""
+    """nerfacto made cheap enough for a 2-core CPU, chosen by measurement on bench-room.
+
+    Sweep (bench-room 320x240, 80 train / 20 held-out views; 600 steps each, 1 torch thread, run
+    2-3 at a time with `python /tmp/nf/run.py TAG cpu-fast 600s "MOD"` (the bench's trainer and
+    evaluate_views over the first 10 held-out views), machine load 9-19 from other users, so
+    compare PSNR at equal steps and CPU ms per step, not wall time):
+
+    | variant (on the values below)                              | PSNR dB | SSIM  | CPU ms/step |
+    |------------------------------------------------------------|---------|-------|-------------|
+    | A nerfacto switches (contract, appearance + pose refine)   | 22.96   | 0.547 | 193         |
+    | F appearance / pose refinement "auto" (both off here)      | 23.75   | 0.639 | 158         |
+    | B bounds "aabb" + F                                        | 22.39   | 0.496 | 151         |
+    | E B + max_res "footprint" (499)                            | 22.49   | 0.510 | 154         |
+    | G B + max_res 256                                          | 22.80   | 0.528 | 152         |
+    | C B + occupancy grid (64^3, from step 200, every 16)       | 22.25   | 0.497 | 164         |
+    | D B + lr decay 1e-2 -> 1e-3 over the 600 steps             | 22.20   | 0.482 | 157         |
+
+    So cpu-fast takes F: appearance embedding and pose refinement only when the capture needs
+    them; the bounded (AABB) mode, the footprint resolution, the occupancy grid and a short lr
+    decay are implemented and switchable but lost on bench-room at this budget, so they stay off.
+    All variants use the fused Adam step (nerf/optim.py). The result, `cloudstudio bench nerf
+    --scene bench-room --preset cpu-fast --minutes 5` (load 2.5-4.7): 2035 steps, 29.21 dB / SSIM
+    0.881 on the 20 held-out views, 8476 rays/s, peak RSS 1.45 GB (the placeholder: ~23.8 dB).
+    """
     cfg = NerfactoConfig()
     cfg.train_num_rays_per_batch = 1024
     cfg.sampler.num_proposal_samples_per_ray = (64, 32)
     cfg.sampler.num_nerf_samples_per_ray = 24
     cfg.field.grid.log2_hashmap_size = 17
     cfg.field.grid.max_res = 1024
+    cfg.fit.appearance = "auto"
+    cfg.fit.pose_refinement = "auto"
+    # render chunks that stay in cache: a 320x240 frame took 12.6 s in chunks of 32768 rays and
+    # 3.3 s in chunks of 1024, an 80x60 preview 2.8 s vs 0.35 s (placeholder bench-room model,
+    # 2 threads, load 2.6-3.4; /tmp/nf/chunk.py)
+    cfg.eval_num_rays_per_chunk = 1024
     cfg.mixed_precision = False
     return cfg
 

@@ -39,10 +39,11 @@ class RayBatch:
     directions: torch.Tensor
     camera_indices: torch.Tensor
     rgb: torch.Tensor
+    depth: torch.Tensor | None = None  # (n,) sparse depth target in model units, 0 = none
 
     def to(self, device) -> RayBatch:
         return RayBatch(self.origins.to(device), self.directions.to(device), self.camera_indices.to(device),
-                        self.rgb.to(device))
+                        self.rgb.to(device), None if self.depth is None else self.depth.to(device))
 
 
 def load_project_scene(project: Path | str, holdout_every: int = 8):
@@ -86,6 +87,34 @@ def _pinhole_rays(u: torch.Tensor, v: torch.Tensor, K: torch.Tensor, c2w: torch.
     return o.float().contiguous(), d.float().contiguous()
 
 
+def sparse_depth_pixels(points: np.ndarray, intr: Intrinsics, c2w: np.ndarray, bin_px: int = 4,
+                        tolerance: float = 1.1) -> tuple[np.ndarray, np.ndarray]:
+    """(row-major pixel indices (k,), distances along the ray (k,)) of ``points`` (M, 3) seen by the
+    pinhole camera (intr, c2w) in the points' frame; occlusion handled as ``attach_sparse_depth``."""
+    cam = (points - c2w[:3, 3]) @ c2w[:3, :3]
+    z = cam[:, 2]
+    front = z > 1e-6
+    cam, z = cam[front], z[front]
+    u = intr.K[0, 0] * cam[:, 0] / z + intr.K[0, 2]
+    v = intr.K[1, 1] * cam[:, 1] / z + intr.K[1, 2]
+    ok = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    ui, vi, dist, zi = u[ok].astype(np.int64), v[ok].astype(np.int64), np.linalg.norm(cam[ok], axis=1), z[ok]
+    if len(dist) == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    bw, bh = intr.width // bin_px + 1, intr.height // bin_px + 1
+    near = np.full((bh, bw), np.inf)  # nearest z-depth per bin (z, not distance: a fronto-parallel
+    np.minimum.at(near, (vi // bin_px, ui // bin_px), zi)  # wall has one z across its bins)
+    padded = np.pad(near, 1, constant_values=np.inf)
+    near3 = np.min([padded[dy:dy + bh, dx:dx + bw] for dy in range(3) for dx in range(3)], axis=0)
+    keep = zi <= tolerance * near3[vi // bin_px, ui // bin_px]
+    pix, dist = vi[keep] * intr.width + ui[keep], dist[keep]
+    order = np.lexsort((dist, pix))  # nearest first within each pixel
+    pix, dist = pix[order], dist[order]
+    first = np.ones(len(pix), bool)
+    first[1:] = pix[1:] != pix[:-1]
+    return pix[first], dist[first]
+
+
 def _read_rgb(path: Path, size: tuple[int, int] | None) -> np.ndarray:
     from PIL import Image
     try:
@@ -114,6 +143,16 @@ class RayDataset:
         model_scene = scene.transformed(self.to_model)
         self.scale = float(np.cbrt(np.linalg.det(self.to_model[:3, :3])))
         self.c2w = model_scene.c2w[self.indices]  # (n, 4, 4) float64, model frame
+        # what nerf/scenefit.py decides from: sparse points (model frame), pose quality
+        self.points_model = None if model_scene.points is None else np.asarray(model_scene.points, np.float64)
+        self.point_colors = scene.point_colors
+        stats = scene.metadata.get("stats") or {}
+        err = stats.get("reprojection_error_px") if isinstance(stats, dict) else None
+        self.reprojection_error_px = None if err is None else float(err)
+        src = scene.metadata.get("source")
+        # a cloudstudio synthetic scene writes gt.json beside transforms.json: its poses are exact
+        self.exact_poses = bool(src) and (Path(str(src)).parent / "gt.json").is_file()
+        self.depth: torch.Tensor | None = None  # (n_pixels,) sparse depth targets, see attach_sparse_depth
         self.intrinsics: list[Intrinsics] = []
         pixels, offsets = [], [0]
         for i in self.indices:
@@ -146,7 +185,24 @@ class RayDataset:
         w = self.widths[cam]
         v, u = local // w, local % w
         o, d = _pinhole_rays(u.double() + 0.5, v.double() + 0.5, self._K[cam], self._c2w[cam])
-        return RayBatch(o, d, cam, self.pixels[flat].float() / 255.0)
+        depth = None if self.depth is None else self.depth[flat]
+        return RayBatch(o, d, cam, self.pixels[flat].float() / 255.0, depth)
+
+    def attach_sparse_depth(self) -> int:
+        """Sparse depth targets for depth-nerfacto: the sparse points projected into every image
+        (the nearest point per pixel; a point whose z-depth is more than 10 % beyond the nearest one
+        within 3x3 bins of 4x4 pixels counts as occluded and is dropped: on bench-room's 60k points
+        that keeps 23 % of the pixels with a median error of 0.1 % and 0.4 % of them off by > 10 %;
+        8x8 bins / 5 % kept 7 %, 1x1 / 5 % let 2.5 % through off by > 10 %); stored as ``depth`` (n_pixels,)
+        float32 distances along the pixel's ray in model units, 0 where there is none. Returns the
+        number of pixels with a target (0 without points)."""
+        self.depth = torch.zeros(self.num_pixels, dtype=torch.float32)
+        if self.points_model is None or len(self.points_model) == 0:
+            return 0
+        for k in range(len(self)):
+            idx, dist = sparse_depth_pixels(self.points_model, self.intrinsics[k], self.c2w[k])
+            self.depth[int(self.offsets[k]) + torch.from_numpy(idx)] = torch.from_numpy(dist.astype(np.float32))
+        return int((self.depth > 0).sum())
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> RayBatch:
         """``n`` rays drawn uniformly over all pixels (with replacement)."""

@@ -81,10 +81,16 @@ class NerfactoField(nn.Module):
         """(density (...), geo features (..., geo_feat_dim)) at positions (..., 3)."""
         lead = positions.shape[:-1]
         x, inside = self.spatial(positions.reshape(-1, 3))
+        sigma, geo = self._density_and_geo(x)
+        return (sigma * inside).reshape(lead), geo.reshape(*lead, geo.shape[-1])
+
+    def _density_and_geo(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.mlp_base(self.encoding(x))
-        raw, geo = h[:, :1], h[:, 1:]
-        sigma = self.cfg.average_init_density * trunc_exp(raw[:, 0]) * inside
-        return sigma.reshape(lead), geo.reshape(*lead, -1)
+        return self.cfg.average_init_density * trunc_exp(h[:, 0]), h[:, 1:]
+
+    def density_unit(self, x: torch.Tensor) -> torch.Tensor:
+        """Density (n,) at unit-cube grid positions x (n, 3) (what the occupancy grid samples)."""
+        return self._density_and_geo(x)[0]
 
     def _appearance(self, camera_indices: torch.Tensor | None, n: int, like: torch.Tensor) -> torch.Tensor | None:
         if self.embedding_appearance is None:

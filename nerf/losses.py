@@ -11,6 +11,10 @@ normalised spacing s (``RaySamples.spacing_bins``), not in metric distance:
   the proposal networks get its gradient.
 * distortion: sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 (t_{i+1} - t_i), m the mid-points;
   mean over rays.
+* depth (depth-nerfacto, DS-NeRF eq. 7 as nerfstudio's ``ds_nerf_depth_loss``): for rays with a
+  target depth D > 0, -sum_i log(w_i + 1e-7) exp(-(t_i - D)^2 / (2 sigma)) delta_i (sic: 2 sigma,
+  not 2 sigma^2, as nerfstudio), times the mask, mean over all rays of the batch; t_i the
+  Euclidean sample mid-points, delta_i their lengths.
 Shapes: bins (n_rays, n + 1), weights (n_rays, n).
 """
 
@@ -73,3 +77,13 @@ def lossfun_distortion(t: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 def distortion_loss(weights: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     """Mean distortion of the final level (nerfstudio passes weights_list[-1], ray_samples_list[-1])."""
     return torch.mean(lossfun_distortion(bins, weights))
+
+
+def ds_nerf_depth_loss(weights: torch.Tensor, target_depth: torch.Tensor, steps: torch.Tensor,
+                       deltas: torch.Tensor, sigma: float) -> torch.Tensor:
+    """DS-NeRF depth loss (see module docstring): weights, steps, deltas (n_rays, n); target (n_rays,),
+    0 where a ray has no depth target."""
+    mask = (target_depth > 0).to(weights.dtype)
+    kernel = torch.exp(-((steps - target_depth[:, None]) ** 2) / (2 * sigma))
+    per_ray = torch.sum(-torch.log(weights + EPS) * kernel * deltas, dim=-1)
+    return torch.mean(per_ray * mask)

@@ -10,6 +10,12 @@ Training callbacks (nerfstudio's, without a callback framework): call ``before_s
 (sets the proposal weight annealing, mip-NeRF 360 eq. 18) and ``after_step(step)`` (proposal
 update schedule) around each optimisation step. ``param_groups`` names the groups the
 optimiser config uses ("fields", "proposal_networks", "camera_opt").
+Bounded scenes (scene_contraction "none", from the scene fit's AABB): ``make_rays`` clips every
+ray to the box (``ray_box_interval``) instead of the near/far planes. With ``cfg.occupancy.enabled``
+an OccupancyGrid (nerf/occupancy.py), updated in ``after_step``, makes the proposal and field
+evaluations skip samples in empty cells (density and colour exactly 0 there) once it has been
+updated, in training and rendering alike. ``losses(out, rgb, depth)`` adds depth-nerfacto's DS-NeRF
+term when ``cfg.losses.depth_loss_mult`` > 0 and depth targets are given.
 Depths are distances along unit ray directions in model units.
 """
 
@@ -23,7 +29,8 @@ from torch import nn
 
 from cloudstudio.nerf.config import NerfactoConfig
 from cloudstudio.nerf.fields import NerfactoField, ProposalDensityField
-from cloudstudio.nerf.losses import distortion_loss, interlevel_loss, rgb_loss
+from cloudstudio.nerf.losses import distortion_loss, ds_nerf_depth_loss, interlevel_loss, rgb_loss
+from cloudstudio.nerf.occupancy import OccupancyGrid, masked_eval
 from cloudstudio.nerf.rays import RayBundle
 from cloudstudio.nerf.render import (render_accumulation, render_expected_depth, render_median_depth, render_rgb,
                                      render_weights)
@@ -41,6 +48,7 @@ class RenderOutputs:
     expected_depth: torch.Tensor
     weights_list: list[torch.Tensor] = field(default_factory=list)
     bins_list: list[torch.Tensor] = field(default_factory=list)
+    samples_list: list = field(default_factory=list)  # RaySamples per level (depth loss)
 
 
 @dataclass
@@ -49,10 +57,12 @@ class LossTerms:
     interlevel: torch.Tensor
     distortion: torch.Tensor
     camera: torch.Tensor
+    depth: torch.Tensor | None = None  # depth-nerfacto only
 
     @property
     def total(self) -> torch.Tensor:
-        return self.rgb + self.interlevel + self.distortion + self.camera
+        total = self.rgb + self.interlevel + self.distortion + self.camera
+        return total if self.depth is None else total + self.depth
 
 
 def anneal_value(step: int, slope: float, max_iters: int) -> float:
@@ -78,6 +88,7 @@ class NerfactoModel(nn.Module):
         self.sampler = ProposalNetworkSampler(s.num_proposal_samples_per_ray, s.num_nerf_samples_per_ray,
                                               s.initial_sampler, s.use_single_jitter, s.histogram_padding,
                                               s.proposal_update_every, s.proposal_warmup)
+        self.occupancy = OccupancyGrid(cfg.occupancy) if cfg.occupancy.enabled else None
         self.camera_opt = PoseRefinement(num_images, cfg.camera_opt.mode, cfg.camera_opt.trans_l2_penalty,
                                          cfg.camera_opt.rot_l2_penalty)
 
@@ -100,7 +111,37 @@ class NerfactoModel(nn.Module):
 
     def density_fns(self) -> list:
         nets = self.proposal_networks
-        return [nets[min(i, len(nets) - 1)] for i in range(self.cfg.sampler.num_proposal_iterations)]
+        fns = [nets[min(i, len(nets) - 1)] for i in range(self.cfg.sampler.num_proposal_iterations)]
+        if not self._skipping():
+            return fns
+        return [self._skip_empty(fn) for fn in fns]
+
+    def _skipping(self) -> bool:
+        return self.occupancy is not None and int(self.occupancy.updates) > 0
+
+    def _keep(self, flat_positions: torch.Tensor) -> torch.Tensor:
+        x, inside = self.field.spatial(flat_positions)
+        return self.occupancy.occupied(x) & inside
+
+    def _skip_empty(self, fn):
+        """fn evaluated only at occupied positions; density 0 elsewhere."""
+        def masked(positions: torch.Tensor) -> torch.Tensor:
+            flat = positions.reshape(-1, 3)
+            return masked_eval(self._keep(flat), fn, flat).reshape(positions.shape[:-1])
+        return masked
+
+    def _field(self, positions: torch.Tensor, directions: torch.Tensor, cams: torch.Tensor | None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(density (n_rays, n), rgb (n_rays, n, 3)), skipping empty cells when the grid is on."""
+        if not self._skipping():
+            return self.field(positions, directions, cams)
+        lead = positions.shape[:-1]
+        flat, dirs = positions.reshape(-1, 3), directions.reshape(-1, 3)
+        if cams is None:
+            sigma, rgb = masked_eval(self._keep(flat), self.field, flat, dirs)
+        else:
+            sigma, rgb = masked_eval(self._keep(flat), self.field, flat, dirs, cams.expand(lead).reshape(-1))
+        return sigma.reshape(lead), rgb.reshape(*lead, 3)
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         groups = {"fields": list(self.field.parameters()), "proposal_networks": list(self.proposal_networks.parameters())}
@@ -116,11 +157,16 @@ class NerfactoModel(nn.Module):
 
     def after_step(self, step: int) -> None:
         self.sampler.step_cb(step)
+        if self.occupancy is not None and self.occupancy.due(step):
+            self.occupancy.update(self.field.density_unit, step)
 
     def make_rays(self, origins: torch.Tensor, directions: torch.Tensor,
                   camera_indices: torch.Tensor | None = None) -> RayBundle:
         """A RayBundle with the config's near/far planes (nerfstudio's NearFarCollider)."""
         n = origins.shape[0]
+        if self.cfg.scene_contraction == "none":  # bounded: sample only inside the field's box
+            near, far = ray_box_interval(origins, directions, self.field.spatial.aabb, self.cfg.near_plane)
+            return RayBundle(origins, directions, near, far, camera_indices)
         return RayBundle(origins, directions, torch.full((n,), self.cfg.near_plane, device=origins.device),
                          torch.full((n,), self.cfg.far_plane, device=origins.device), camera_indices)
 
@@ -130,7 +176,7 @@ class NerfactoModel(nn.Module):
             rays = RayBundle(o, d, rays.nears, rays.fars, rays.camera_indices)
         samples, weights_list, samples_list = self.sampler(rays, self.density_fns(), generator)
         cams = None if rays.camera_indices is None else rays.camera_indices[:, None]
-        sigma, rgb = self.field(samples.positions(), samples.directions(), cams)
+        sigma, rgb = self._field(samples.positions(), samples.directions(), cams)
         weights = render_weights(sigma, samples.deltas)
         out = RenderOutputs(
             rgb=render_rgb(rgb, weights, self.cfg.background_color),
@@ -140,9 +186,22 @@ class NerfactoModel(nn.Module):
         if self.training:
             out.weights_list = weights_list + [weights]
             out.bins_list = [s.spacing_bins for s in samples_list] + [samples.spacing_bins]
+            out.samples_list = samples_list + [samples]
         return out
 
-    def losses(self, out: RenderOutputs, target_rgb: torch.Tensor) -> LossTerms:
+    def losses(self, out: RenderOutputs, target_rgb: torch.Tensor, target_depth: torch.Tensor | None = None
+               ) -> LossTerms:
+        """Loss terms; ``target_depth`` (n_rays,) model units, 0 = none, adds depth-nerfacto's term
+        (the mean over levels of the DS-NeRF loss, times depth_loss_mult) when that is > 0."""
+        terms = self._nerfacto_losses(out, target_rgb)
+        mult = self.cfg.losses.depth_loss_mult
+        if target_depth is not None and mult > 0 and out.samples_list:
+            levels = [ds_nerf_depth_loss(w, target_depth, s.midpoints, s.deltas, self.cfg.losses.depth_sigma)
+                      for w, s in zip(out.weights_list, out.samples_list)]
+            terms.depth = mult * torch.stack(levels).mean()
+        return terms
+
+    def _nerfacto_losses(self, out: RenderOutputs, target_rgb: torch.Tensor) -> LossTerms:
         zero = torch.zeros((), device=target_rgb.device)
         l_rgb = rgb_loss(out.rgb, target_rgb)
         if not out.weights_list:  # eval: only the photometric term exists
@@ -152,6 +211,22 @@ class NerfactoModel(nn.Module):
         dist = lc.distortion_loss_mult * distortion_loss(out.weights_list[-1], out.bins_list[-1])
         cam = self.camera_opt.regularizer() if self.camera_opt.mode != "off" else zero
         return LossTerms(l_rgb, inter, dist, cam)
+
+
+def ray_box_interval(origins: torch.Tensor, directions: torch.Tensor, aabb: torch.Tensor, near_plane: float
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(near, far) (n,) of rays (n, 3) through the box aabb (2, 3) (slab method), near >= near_plane;
+    a ray that misses the box gets a short interval at near_plane (its samples fall outside the
+    box, where the field's density is 0). A zero direction component is nudged to 1e-9 so no
+    0 * inf = NaN appears."""
+    d = torch.where(directions.abs() < 1e-9, torch.full_like(directions, 1e-9), directions)
+    inv = 1.0 / d
+    t0, t1 = (aabb[0] - origins) * inv, (aabb[1] - origins) * inv
+    tmin = torch.minimum(t0, t1).amax(dim=-1)
+    tmax = torch.maximum(t0, t1).amin(dim=-1)
+    near = torch.clamp(tmin, min=near_plane)
+    far = torch.maximum(tmax, near + 1e-3)
+    return near, far
 
 
 @torch.no_grad()

@@ -33,7 +33,10 @@ def build_optimizers(param_groups: dict[str, list[torch.nn.Parameter]], cfg: Opt
             continue
         g: OptimizerGroupConfig = getattr(cfg, name)
         cls = torch.optim.Adam if g.optimizer == "adam" else torch.optim.RAdam
-        opt = cls(params, lr=g.lr, eps=g.eps, weight_decay=g.weight_decay)
+        # fused: one kernel per group instead of ~10 elementwise passes over every table (the
+        # unfused Adam step was ~15 % of a cpu-fast step here; same update rule)
+        fused = cls is torch.optim.Adam and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
+        opt = cls(params, lr=g.lr, eps=g.eps, weight_decay=g.weight_decay, **({"fused": True} if fused else {}))
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step, g=g: lr_at(step, g) / g.lr)
         out[name] = (opt, sched)
     return out

@@ -65,7 +65,10 @@ class TrainedModel:
         dev = resolve_device(device)
         state = ckpt.load_checkpoint(model_dir, map_location=str(dev))
         cfg = TrainConfig.from_json(state["config_json"], f"{model_dir}/{ckpt.CHECKPOINT_NAME}")
-        model = NerfactoModel(cfg.model, num_images=int(state["num_images"]))
+        from cloudstudio.nerf.scenefit import SceneFit, nerfacto_fit, resolved_config
+        fit = SceneFit.from_dict(state["scene_fit"]) if "scene_fit" in state else nerfacto_fit(cfg.model)
+        aabb = None if fit.aabb is None else torch.tensor(fit.aabb, dtype=torch.float32).reshape(2, 3)
+        model = NerfactoModel(resolved_config(cfg.model, fit), num_images=int(state["num_images"]), aabb=aabb)
         model.load_state_dict(state["model"])
         return cls(model.to(dev).eval(), np.asarray(state["to_model"], np.float64), int(state["step"]))
 

@@ -16,10 +16,19 @@ measured; the run stops when it has not improved by ``plateau_min_delta_db`` for
 ``plateau_patience`` evaluations. ``minutes`` bounds the total training time of the model (it
 accumulates across resumes, like the step count).
 
+Scene fit: the model is built from ``resolved_config(cfg.model, fit)`` where ``fit =
+fit_scene(cfg.model, train_data)`` (nerf/scenefit.py: bounds, finest resolution, appearance
+embedding, pose refinement, each "auto" decided from the data); ``cfg`` itself is saved unchanged,
+the fit goes into every checkpoint ("scene_fit") and its summary, and a resume refuses a fit that
+would build a different model. ``method="depth-nerfacto"`` attaches sparse SfM depth targets to the
+training rays (``RayDataset.attach_sparse_depth``) for the model's depth loss.
+
 Callbacks: ``add_callback(CallbackPoint.BEFORE_STEP, fn)`` etc., ``fn(trainer, step)``; the model's
-proposal annealing and update schedule are registered this way. ``mixed_precision`` is not
-applied yet: everything runs in float32 until bf16's effect on PSNR has been measured (DESIGN
-section 4 asks for bf16, not fp16, where mixed precision is used).
+proposal annealing, update schedule and occupancy-grid updates are registered this way.
+``mixed_precision`` is not applied yet: everything runs in float32 until bf16's effect on PSNR has
+been measured (DESIGN section 4 asks for bf16, not fp16, where mixed precision is used).
+Timing: ``run`` first calls ``warm_up`` (one untimed forward/backward that loads the C++ kernel),
+so ``train_seconds`` and ``step_seconds`` hold training steps only.
 
 Threads: ``run``/``step`` run on one worker thread (any); ``TrainControl.pause/resume/cancel`` may
 be called from any thread; callbacks and ``on_progress`` run on the worker thread.
@@ -43,16 +52,18 @@ from typing import Literal
 import numpy as np
 import torch
 from cloudstudio.nerf import checkpoint as ckpt
-from cloudstudio.nerf.config import NerfactoConfig, config_from_dict, preset
+from cloudstudio.nerf.config import DEPTH_NERFACTO_LOSS_MULT, METHODS, NerfactoConfig, config_from_dict, preset
 from cloudstudio.nerf.data import RayBatch, RayDataset
 from cloudstudio.nerf.evaluate import psnr_from_mse
 from cloudstudio.nerf.model import NerfactoModel, render_in_chunks
 from cloudstudio.nerf.optim import build_optimizers
+from cloudstudio.nerf.scenefit import SceneFit, fit_scene, resolved_config
 
 
 @dataclass
 class TrainConfig:
     preset: str = "nerfacto"
+    method: Literal["nerfacto", "depth-nerfacto"] = "nerfacto"
     model: NerfactoConfig = field(default_factory=NerfactoConfig)
     seed: int = 0
     max_steps: int | None = None  # None: model.max_num_iterations
@@ -68,8 +79,15 @@ class TrainConfig:
     max_rollbacks: int = 5
 
     @classmethod
-    def for_preset(cls, name: str, **overrides) -> TrainConfig:
-        return cls(preset=name, model=preset(name), **overrides)
+    def for_preset(cls, name: str, method: str = "nerfacto", **overrides) -> TrainConfig:
+        """The preset's model; method "depth-nerfacto" adds depth-nerfacto's depth loss."""
+        if method not in METHODS:
+            from cloudstudio.io.errors import InputError
+            raise InputError(f"unknown method {method!r}", f"use one of {', '.join(METHODS)}")
+        model = preset(name)
+        if method == "depth-nerfacto":
+            model.losses.depth_loss_mult = DEPTH_NERFACTO_LOSS_MULT
+        return cls(preset=name, method=method, model=model, **overrides)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
@@ -181,7 +199,14 @@ class Trainer:
         self.control = control or TrainControl()
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)  # parameter initialisation
-        self.model = NerfactoModel(cfg.model, num_images=len(train_data)).to(self.device)
+        # cfg stays as the user gave it (what config.json keeps); the model is built from the
+        # scene-fitted copy, and the fit itself is saved in every checkpoint (nerf/scenefit.py)
+        self.fit = fit_scene(cfg.model, train_data)
+        self.model_cfg = resolved_config(cfg.model, self.fit)
+        if cfg.method == "depth-nerfacto":
+            train_data.attach_sparse_depth()
+        aabb = None if self.fit.aabb is None else torch.tensor(self.fit.aabb, dtype=torch.float32).reshape(2, 3)
+        self.model = NerfactoModel(self.model_cfg, num_images=len(train_data), aabb=aabb).to(self.device)
         self.model.train()
         self.optimizers = build_optimizers(self.model.param_groups(), cfg.model.optim)
         self.batch_rng = torch.Generator().manual_seed(cfg.seed)  # pixel choice (CPU: images live there)
@@ -202,6 +227,7 @@ class Trainer:
         # state_dict() holds the live tensors: the snapshot must be a copy
         self._snapshot = copy.deepcopy(self.state_dict()) if self.model_dir is None else None
         self._last_save_time = time.monotonic()
+        self._warmed = False
 
     # ------------------------------------------------------------------ callbacks, state
     def add_callback(self, point: CallbackPoint, fn: Callable[[Trainer, int], None]) -> None:
@@ -220,7 +246,7 @@ class Trainer:
         return {
             "config_json": self.cfg.to_json(), "step": self.step_count, "train_seconds": self.train_seconds,
             "num_images": len(self.train_data), "to_model": self.train_data.to_model.tolist(),
-            "model": self.model.state_dict(),
+            "scene_fit": self.fit.to_dict(), "model": self.model.state_dict(),
             "optimizers": {k: o.state_dict() for k, (o, _s) in self.optimizers.items()},
             "schedulers": {k: s.state_dict() for k, (_o, s) in self.optimizers.items()},
             "rng": {"batch": self.batch_rng.get_state(), "sample": self.sample_rng.get_state()},
@@ -251,7 +277,8 @@ class Trainer:
             ckpt.write_config(self.model_dir, self.cfg.to_json())
             ckpt.save_checkpoint(self.model_dir, state, {
                 "step": self.step_count, "train_seconds": round(self.train_seconds, 3),
-                "eval_psnr": self.last_eval_psnr, "preset": self.cfg.preset,
+                "eval_psnr": self.last_eval_psnr, "preset": self.cfg.preset, "method": self.cfg.method,
+                "scene_fit": self.fit.to_dict(),
                 "to_model": self.train_data.to_model.tolist()})
         self._last_save_time = time.monotonic()
         self._fire(CallbackPoint.AFTER_SAVE, self.step_count)
@@ -267,6 +294,11 @@ class Trainer:
             raise ProjectError(f"The model in '{self.model_dir}' was trained on other cameras "
                                f"({state['num_images']} training views) than the project has now "
                                f"({len(self.train_data)}).", "Train again from the start with --fresh.")
+        if "scene_fit" in state and not SceneFit.from_dict(state["scene_fit"]).same_model(self.fit):
+            from cloudstudio.io.errors import ProjectError
+            raise ProjectError(f"The model in '{self.model_dir}' was fitted to the scene differently "
+                               f"({state['scene_fit']}) than it is now ({self.fit.to_dict()}).",
+                               "Train again from the start with --fresh.")
         self.load_state_dict(state)
         return True
 
@@ -299,7 +331,7 @@ class Trainer:
         batch = self.train_data.sample(self.cfg.model.train_num_rays_per_batch, self.batch_rng).to(self.device)
         rays = self.model.make_rays(batch.origins, batch.directions, batch.camera_indices)
         out = self.model(rays, generator=self.sample_rng)
-        terms = self.model.losses(out, batch.rgb)
+        terms = self.model.losses(out, batch.rgb, batch.depth)
         loss = terms.total
         self._zero_grad()
         if not bool(torch.isfinite(loss)):
@@ -328,6 +360,25 @@ class Trainer:
         rays = self.model.make_rays(b.origins, b.directions, None)
         out = render_in_chunks(self.model, rays, self.cfg.model.eval_num_rays_per_chunk)
         return psnr_from_mse(float(torch.mean((out.rgb - b.rgb) ** 2)))
+
+    def warm_up(self) -> float:
+        """One untimed forward + backward of a full batch drawn from its own generator: loads (or
+        JIT-builds) the C++ hash grid and makes the first allocations outside ``train_seconds``.
+        Parameters, optimiser, RNG and schedule states are left exactly as they were (a resumed
+        run stays bit-exact); ``run`` calls it once. Returns its seconds."""
+        t0 = time.perf_counter()
+        extra = self.model.get_extra_state()
+        gen = torch.Generator().manual_seed(self.cfg.seed + 424242)
+        batch = self.train_data.sample(self.cfg.model.train_num_rays_per_batch, gen).to(self.device)
+        rays = self.model.make_rays(batch.origins, batch.directions, batch.camera_indices)
+        out = self.model(rays, generator=torch.Generator(device=self.device).manual_seed(self.cfg.seed + 424243))
+        terms = self.model.losses(out, batch.rgb, batch.depth)
+        if bool(torch.isfinite(terms.total)):
+            terms.total.backward()
+        self._zero_grad()
+        self.model.set_extra_state(extra)
+        self._warmed = True
+        return time.perf_counter() - t0
 
     # ------------------------------------------------------------------ the loop
     def _eval_and_check_plateau(self) -> bool:
@@ -376,6 +427,8 @@ class Trainer:
         if self.model_dir is not None and not ckpt.has_checkpoint(self.model_dir):
             self.save()  # there is always a last good checkpoint to roll back to
         reason = self._stop_reason()
+        if reason is None and not self._warmed:
+            self.warm_up()
         while reason is None:
             self.control.wait_while_paused()
             if self.control.cancelled:

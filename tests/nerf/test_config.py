@@ -88,3 +88,13 @@ def test_from_json_rejects_unknown_keys_and_bad_json() -> None:
     c = NerfactoConfig.from_json('{"near_plane": 1, "sampler": {"num_nerf_samples_per_ray": 32}}')
     assert c.near_plane == 1.0 and isinstance(c.near_plane, float) and c.sampler.num_nerf_samples_per_ray == 32
     assert c.sampler.num_proposal_samples_per_ray == (256, 96)
+
+
+def test_train_defaults_to_cpu_fast_on_a_cpu_and_nerfacto_with_cuda() -> None:
+    import torch
+    from cloudstudio.nerf.cli_commands import default_preset
+    assert default_preset("cpu") == "cpu-fast"
+    assert default_preset("auto") == ("nerfacto" if torch.cuda.is_available() else "cpu-fast")
+    c = preset("cpu-fast")  # the measured choice (config docstring): only the needs-based switches
+    assert (c.fit.bounds, c.fit.appearance, c.fit.pose_refinement, c.occupancy.enabled) == ("contract", "auto", "auto", False)
+    assert (NerfactoConfig().fit.appearance, NerfactoConfig().fit.pose_refinement) == ("on", "on")  # nerfacto's

@@ -101,9 +101,9 @@ def _inject_nan(t: Trainer, calls: set[int]) -> list[int]:
     real = t.model.losses
     counter = [0]
 
-    def losses(out, target):
+    def losses(out, target, target_depth=None):
         counter[0] += 1
-        terms = real(out, target)
+        terms = real(out, target, target_depth)
         if counter[0] in calls:
             return LossTerms(terms.rgb * float("nan"), terms.interlevel, terms.distortion, terms.camera)
         return terms
