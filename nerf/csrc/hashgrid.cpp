@@ -327,7 +327,12 @@ std::vector<torch::Tensor> backward(torch::Tensor grad_out, torch::Tensor x, tor
 
 }  // namespace
 
+// The kernels touch no Python object, so they run without the GIL: a GUI main thread (or any
+// other Python thread) keeps running while a worker trains or renders. Arguments are converted
+// before, and results after, the release (pybind11 call_guard scope).
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &forward, "hash grid forward (N,3) -> (N, L*F)");
-  m.def("backward", &backward, "hash grid backward -> [grad_x or None, grad_table or None]");
+  m.def("forward", &forward, "hash grid forward (N,3) -> (N, L*F)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("backward", &backward, "hash grid backward -> [grad_x or None, grad_table or None]",
+        py::call_guard<py::gil_scoped_release>());
 }

@@ -202,3 +202,37 @@ def test_gradient_to_one_input_only(ext, wants) -> None:
     enc.table.requires_grad_(True)
     _close(grads[0], grads[1], torch.float64, scale=32)
     assert grads[0].abs().max() > 0.1  # init 1.0: a real gradient, not zeros on both sides
+
+
+def test_the_kernel_lets_other_python_threads_run(ext) -> None:
+    """The extension releases the GIL (call_guard in csrc/hashgrid.cpp): while a worker thread
+    runs forward passes, the main thread keeps ticking. Held, the worst gap between its 1 ms
+    sleeps would be a whole call; released, it stays far below half of one (seen: 5 ms vs 450 ms)."""
+    import threading
+    import time
+
+    from cloudstudio.nerf.hashgrid_cpp import hash_grid_cpp
+    enc = HashGridEncoding(16, 2, 19, 16, 2048)
+    x = torch.rand(1 << 18, 3, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        hash_grid_cpp(enc, x)
+        start = time.perf_counter()
+        hash_grid_cpp(enc, x)
+        call = time.perf_counter() - start
+    done = threading.Event()
+
+    def work() -> None:
+        with torch.no_grad():
+            for _ in range(4):
+                hash_grid_cpp(enc, x)
+        done.set()
+
+    worker = threading.Thread(target=work)
+    last, worst = time.perf_counter(), 0.0
+    worker.start()
+    while not done.is_set():
+        time.sleep(0.001)
+        now = time.perf_counter()
+        worst, last = max(worst, now - last), now
+    worker.join()
+    assert worst < 0.5 * call, f"main thread stalled {worst * 1e3:.0f} ms during {call * 1e3:.0f} ms calls"
