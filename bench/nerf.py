@@ -1,71 +1,128 @@
 """`cloudstudio bench nerf`: held-out PSNR / SSIM of the radiance field against training time.
 
-A synthetic scene is rendered with ``cloudstudio.io.synthetic.write_scene`` into WORK/scene
-("bench-room": 320x240, 100 views, every 5th held out; or any synthetic name ``named_scene``
-knows, e.g. demo or room-<layout>-<seed>), then trained with the project's own Trainer
-(``cloudstudio.nerf.trainer``) for ``--minutes`` of training time and/or ``--max-steps`` steps,
-early stop off (a benchmark spends its whole budget).
+Scenes and resolution (the JSON's "resolution" is the [width, height] trained and evaluated):
+- synthetic (``bench-room``: 320x240, 100 views, every 5th held out; or any name ``named_scene``
+  knows): rendered with ``cloudstudio.io.synthetic.write_scene`` into WORK/scene, scale 1;
+- ``cup`` (../shared/data/cup, 77 photos 800x600, COLMAP sparse/0 via ``load_colmap_model``):
+  held out every 8th image by sorted name (the loader's LLFF rule: 10 test, 67 train);
+- ``figurine`` (../shared/data/figurine, transforms_{train,test}.json via
+  ``load_transforms_json``): its own split, 88 train / 22 test (val is the same frames);
+  OpenCV distortion is removed at load by ``nerf.data.RayDataset`` (``undistort_image``).
+Real scenes default to ``--image-scale 0.5`` (cup 400x300, figurine 400x400).
+
+Training: the project's Trainer, early stop off (a benchmark spends its whole budget).
+Warm-up: before timing, ``Trainer.warm_up()`` runs one untimed forward + backward (the C++
+hash-grid JIT load/build, allocator and thread-pool warm-up; the model's state is left as it was),
+so it counts in neither train_seconds nor the curve (``warmup_seconds`` reports it). A Trainer
+without that API gets one step on a throwaway copy instead (what results made before it used).
 
 Measures:
 - ``curve``: [[train seconds, PSNR dB], ...] of a FIXED set of held-out rays (the trainer's
-  ``eval_rays``, drawn once from the held-out views), measured about ``CURVE_POINTS`` times over
-  the budget and once at the end; train seconds are the trainer's (step time only: evaluation
-  time is not counted), strictly increasing. Rendering every held-out image at every point would
-  cost more than the training on a CPU, hence the fixed rays.
-- ``test_psnr`` / ``test_ssim``: means over every held-out image rendered in full at the end
-  (``nerf.evaluate.evaluate_views``; SSIM as skimage's Gaussian SSIM).
-- ``rays_per_s``: training rays per wall second, batch size / median step time over the steps
-  after the first 4 (warm-up and one-off allocation); all steps when there are fewer.
-JSON (keys read by scripted checks, in this order first): scene, preset, test_psnr, test_ssim,
-iterations, train_seconds, rays_per_s, curve; then stop_reason, device, views and resolution.
-A PNG of the curve is drawn with matplotlib (Agg backend) when it is installed.
-
-Not yet: the real captures cup / figurine (a clear error for now) and ``--vs nerfstudio``
-(running nerfstudio's nerfacto on the same data), which come in a later step.
+  ``eval_rays``, drawn once from the held-out views), about ``CURVE_POINTS`` times over the
+  budget and at the end; train seconds are step time only (evaluation is not counted).
+  ``curve_steps``: the same points as [step, seconds, psnr]; ``curve_cpu``: [[CPU seconds of the
+  steps (all threads of this process), psnr], ...], the steadier clock on a shared machine.
+- ``test_psnr`` / ``test_ssim``: means over every held-out image rendered in full at the end.
+- ``rays_per_s``: batch size / median step time (steps after the first 4).
+- ``render_ms``: one full frame at 80x60 (the preview), 320x240 and 640x480 from the first held-out
+  pose (``render_api.render_view`` on a snapshot; median of 3 after one untimed render).
+- ``peak_rss_mb``: ru_maxrss of this process after our run (includes the loaded images).
+- ``--vs nerfstudio`` (bench/nerfstudio.py): nerfstudio 1.1.5's nerfacto on the same pixels and
+  split, run AFTER ours in the same invocation (sequential, never concurrent), measured on the same
+  fixed rays with our code; adds "nerfstudio" (its curve, test PSNR/SSIM, s/iter, peak RSS of
+  the child) and "vs". ``--equal-iterations`` then trains ours with preset nerfacto for
+  nerfstudio's iteration count and compares PSNR at nerfstudio's evaluated steps and s/iter.
+  ``--ns-result JSON`` reuses the "nerfstudio" block of an earlier result on the same data.
+JSON keys read by scripted checks come first (JSON_KEYS). A PNG of the curves is drawn with
+matplotlib (Agg) when it is installed.
 """
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import hashlib
 import json
 import math
+import resource
 import shutil
 import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 PRESETS = ("nerfacto", "cpu-fast", "big")
 REAL_SCENES = ("cup", "figurine")
+REAL_SCALE = 0.5
 CURVE_POINTS = 20  # periodic evaluations over the budget (plus one at the end)
+RENDER_SIZES = ((80, 60), (320, 240), (640, 480))
 JSON_KEYS = ("scene", "preset", "test_psnr", "test_ssim", "iterations", "train_seconds", "rays_per_s", "curve")
 
 
 def add_parser(bench_subparsers) -> None:
     """Add `nerf` to the `cloudstudio bench` subparsers."""
     p = bench_subparsers.add_parser("nerf", help="held-out PSNR/SSIM of nerfacto against training time",
-                                    description="Train the radiance field on a synthetic scene and report "
-                                    "held-out PSNR and SSIM, throughput and a PSNR-against-time curve.")
+                                    description="Train the radiance field on a scene and report held-out PSNR "
+                                    "and SSIM, throughput, render times and a PSNR-against-time curve.")
     p.add_argument("--scene", default="bench-room",
-                   help="bench-room (default), or a synthetic scene name (demo, room-<layout>-<seed>)")
+                   help="bench-room (default), cup, figurine, or a synthetic scene name (demo, room-<layout>-<seed>)")
     p.add_argument("--preset", choices=PRESETS, default="cpu-fast")
     p.add_argument("--minutes", type=float, default=5.0, help="training-time budget in minutes (default 5)")
     p.add_argument("--max-steps", type=int, default=None, help="also stop after this many steps")
+    p.add_argument("--image-scale", type=float, default=None,
+                   help=f"resize images by this factor (default {REAL_SCALE} for cup/figurine, 1 for synthetic)")
     p.add_argument("--json", required=True, help="write the results here")
     p.add_argument("--png", default=None, help="draw PSNR against training time here")
-    p.add_argument("--work", default=None, help="working folder (kept; the scene is reused from it); "
+    p.add_argument("--work", default=None, help="working folder (kept; a synthetic scene is reused from it); "
                    "default a temporary folder, deleted at the end")
+    p.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--no-render-times", action="store_true", help="skip the render-time measurement")
+    p.add_argument("--vs", choices=("nerfstudio",), default=None,
+                   help="also run nerfstudio 1.1.5's nerfacto on the same data (bench/install_nerfstudio.sh)")
+    p.add_argument("--ns-minutes", type=float, default=None, help="nerfstudio's budget (default --minutes)")
+    p.add_argument("--ns-max-steps", type=int, default=None, help="also stop nerfstudio after this many steps")
+    p.add_argument("--ns-env", default=None, help="nerfstudio's venv (default $CLOUDSTUDIO_NS_ENV or /work/nsenv)")
+    p.add_argument("--ns-result", default=None, help="reuse nerfstudio's run: the nerfstudio block of an earlier "
+                   "result JSON, or a kept run folder (WORK/nerfstudio/run), measured again")
+    p.add_argument("--ns-full-views", type=int, default=None,
+                   help="held-out views nerfstudio renders in full at the end (default all)")
+    p.add_argument("--equal-iterations", action="store_true",
+                   help="with --vs: also train ours with preset nerfacto for nerfstudio's iteration count")
     p.set_defaults(func=main)
 
 
-def _scene_folder(work: Path, name: str, overrides: dict) -> tuple[Path, list[int], list[int]]:
+def default_data_dir() -> Path:
+    from cloudstudio.bench.sfm import default_data_dir as sfm_data_dir
+    return sfm_data_dir()
+
+
+def load_scene(name: str, work: Path, data_dir: Path | None, overrides: dict):
+    """-> (SceneData, train indices, test indices, split description)."""
+    from cloudstudio.io.dataset import load_colmap_model, load_transforms_json
+    from cloudstudio.io.errors import InputError
+
+    if name in REAL_SCENES:
+        root = (data_dir or default_data_dir()) / name
+        if not root.is_dir():
+            raise InputError(f"The real capture '{root}' is missing.", "Pass --data with the shared data folder.")
+        if name == "cup":
+            scene = load_colmap_model(root / "sparse" / "0", root / "images")
+            return scene, scene.train_indices, scene.test_indices, "every 8th image by sorted name held out"
+        scene = load_transforms_json(root)
+        return scene, scene.train_indices, scene.test_indices, "transforms_train.json / transforms_test.json"
+    folder, train_idx, test_idx = _synthetic_folder(work, name, overrides)
+    scene = load_transforms_json(folder / "transforms.json")
+    scene.train_indices, scene.test_indices = train_idx, test_idx
+    return scene, train_idx, test_idx, "the generator's held-out views (gt.json test_indices)"
+
+
+def _synthetic_folder(work: Path, name: str, overrides: dict) -> tuple[Path, list[int], list[int]]:
     """Render (or reuse) WORK/scene; -> (folder, train indices, test indices)."""
     from cloudstudio.io.errors import InputError
     from cloudstudio.io.synthetic import write_scene
 
-    if name in REAL_SCENES:
-        raise InputError(f"--scene {name} is a real capture, which bench nerf does not run yet.",
-                         "Use --scene bench-room or another synthetic scene for now.")
     folder = work / "scene"
     gt_path = folder / "gt.json"
     if gt_path.is_file():
@@ -82,72 +139,156 @@ def _scene_folder(work: Path, name: str, overrides: dict) -> tuple[Path, list[in
     return folder, list(files.train_indices), list(files.test_indices)
 
 
-def _build(folder: Path, train_idx: list[int], test_idx: list[int], cfg):
-    from cloudstudio.io.dataset import load_transforms_json
+def build_datasets(scene, train_idx: list[int], test_idx: list[int], image_scale: float):
     from cloudstudio.nerf.data import RayDataset, model_similarity
+
+    to_model = model_similarity(scene)
+    return RayDataset(scene, train_idx, to_model, image_scale), RayDataset(scene, test_idx, to_model, image_scale)
+
+
+def _warm_up(trainer) -> float:
+    """Untimed warm-up before timing (see the module docstring); -> its seconds."""
+    if hasattr(trainer, "warm_up"):
+        return round(trainer.warm_up(), 3)
+    # a trainer without the API: one step on a throwaway copy
     from cloudstudio.nerf.trainer import Trainer
 
-    scene = load_transforms_json(folder / "transforms.json")
-    scene.train_indices, scene.test_indices = train_idx, test_idx
-    to_model = model_similarity(scene)
-    train = RayDataset(scene, train_idx, to_model, cfg.image_scale)
-    held = RayDataset(scene, test_idx, to_model, cfg.image_scale)
-    return Trainer(cfg, train, held, None)
+    t0 = time.perf_counter()
+    Trainer(copy.deepcopy(trainer.cfg), trainer.train_data, trainer.eval_data, None).step()
+    return round(time.perf_counter() - t0, 3)
 
 
-def _train_with_curve(trainer, minutes: float | None, max_steps: int | None) -> tuple[object, list[list[float]]]:
-    """trainer.run, evaluating the fixed held-out rays about CURVE_POINTS times over whichever
-    budget binds first (a point is due when the time or the step interval has passed); -> (summary, curve)."""
-    curve: list[list[float]] = []
-    dt = math.inf if minutes is None else minutes * 60 / CURVE_POINTS
-    dn = math.inf if max_steps is None else max(1, math.ceil(max_steps / CURVE_POINTS))
+def _train_with_curve(trainer, dt: float, dn: float, at_steps: set[int]):
+    """trainer.run, evaluating the fixed held-out rays every ``dt`` train seconds, every ``dn``
+    steps and at the steps ``at_steps``; -> (summary, [[step, seconds, psnr, cpu seconds], ...])."""
+    points: list[list[float]] = []
     due = {"t": dt, "n": dn}
+
+    def point() -> list[float]:
+        cpu = round(sum(trainer.step_cpu_seconds), 3)
+        return [trainer.step_count, round(trainer.train_seconds, 3), trainer.evaluate(), cpu]
 
     def on_progress(p) -> None:
         t, n = trainer.train_seconds, trainer.step_count
-        if t >= due["t"] or n >= due["n"]:
-            curve.append([round(t, 3), trainer.evaluate()])
-            due["t"], due["n"] = t + dt, n + dn
+        if t >= due["t"] or n >= due["n"] or n in at_steps:
+            if not points or points[-1][0] != n:
+                points.append(point())
+            while due["t"] <= t:
+                due["t"] += dt
+            while due["n"] <= n:
+                due["n"] += dn
 
     summary = trainer.run(on_progress)
-    if not curve or round(trainer.train_seconds, 3) > curve[-1][0]:
-        curve.append([round(trainer.train_seconds, 3), trainer.evaluate()])
-    return summary, curve
+    if not points or points[-1][0] != trainer.step_count:
+        points.append(point())
+    return summary, points
+
+
+def train_ours(preset: str, train, held, minutes: float | None, max_steps: int | None, device: str,
+               image_scale: float, eval_rays: int | None = None, at_steps: set[int] | None = None,
+               schedule: bool = True) -> tuple[object, object, list[list[float]], float]:
+    """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds)."""
+    from cloudstudio.nerf.trainer import TrainConfig, Trainer
+
+    cfg = TrainConfig.for_preset(preset, minutes=minutes, device=device, early_stop=False, image_scale=image_scale)
+    cfg.max_steps = max_steps if max_steps is not None else 10**9  # the time budget decides
+    cfg.model.steps_per_eval_batch = 0  # the curve is evaluated here
+    if eval_rays is not None:
+        cfg.eval_rays = eval_rays
+    trainer = Trainer(cfg, train, held, None)
+    warm = _warm_up(trainer)
+    dt = minutes * 60 / CURVE_POINTS if (schedule and minutes is not None) else math.inf
+    dn = max(1, math.ceil(max_steps / CURVE_POINTS)) if (schedule and max_steps is not None) else math.inf
+    summary, points = _train_with_curve(trainer, dt, dn, at_steps or set())
+    return trainer, summary, points, warm
+
+
+def render_times(trainer, scene, test_idx: list[int]) -> dict[str, float]:
+    """Milliseconds of one full frame per RENDER_SIZES entry (median of 3 after one warm render)."""
+    from cloudstudio.nerf.render_api import TrainedModel, render_view
+
+    tm = TrainedModel.from_trainer(trainer)
+    intr, c2w = scene.intrinsics[test_idx[0]].without_distortion(), scene.c2w[test_idx[0]]
+    out = {}
+    for w, h in RENDER_SIZES:
+        small = intr.scaled(w / intr.width, h / intr.height)
+        render_view(tm, small, c2w)
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            render_view(tm, small, c2w)
+            times.append(time.perf_counter() - t0)
+        out[f"{w}x{h}"] = round(1000 * statistics.median(times), 1)
+    return out
 
 
 def _rays_per_s(trainer) -> float:
     times = trainer.step_seconds[4:] or trainer.step_seconds
-    if not times:
-        return 0.0
-    return trainer.cfg.model.train_num_rays_per_batch / statistics.median(times)
+    return trainer.cfg.model.train_num_rays_per_batch / statistics.median(times) if times else 0.0
 
 
-def run_bench(scene: str, preset: str, minutes: float | None, max_steps: int | None, work: Path,
-              device: str = "auto", scene_overrides: dict | None = None, eval_rays: int | None = None) -> dict:
-    """Render, train and evaluate; -> the result dict (JSON_KEYS first). ``scene_overrides``
-    (n_views, width, height, holdout_every) and ``eval_rays`` let tests run a tiny scene."""
+def _loadavg() -> str:
+    try:
+        return Path("/proc/loadavg").read_text(encoding="utf-8").strip()
+    except OSError:
+        return "unavailable"
+
+
+def nerf_source_sha() -> str:
+    """sha256 (12 hex) of nerf/*.py and nerf/csrc/*: which state of the trainer was measured."""
+    root = Path(__file__).resolve().parent.parent / "nerf"
+    h = hashlib.sha256()
+    for f in sorted([*root.glob("*.py"), *root.glob("csrc/*")]):
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None = None) -> dict:
+    """Load, train, evaluate (and compare); -> the result dict (JSON_KEYS first)."""
+    # imported before a long run: a file edited during the run must not be half old, half new
+    from cloudstudio.bench import nerfstudio as _ns  # noqa: F401
     from cloudstudio.io.errors import InputError
+    from cloudstudio.nerf import render_api  # noqa: F401
     from cloudstudio.nerf.evaluate import evaluate_views
-    from cloudstudio.nerf.trainer import TrainConfig
 
-    if minutes is None and max_steps is None:
+    if args.minutes is None and args.max_steps is None:
         raise InputError("bench nerf needs a budget.", "Pass --minutes and/or --max-steps.")
-    folder, train_idx, test_idx = _scene_folder(work, scene, dict(scene_overrides or {}))
-    cfg = TrainConfig.for_preset(preset, minutes=minutes, device=device, early_stop=False)
-    cfg.max_steps = max_steps if max_steps is not None else 10**9  # the time budget decides
-    cfg.model.steps_per_eval_batch = 0  # the curve is evaluated here, on a time schedule
-    if eval_rays is not None:
-        cfg.eval_rays = eval_rays
-    trainer = _build(folder, train_idx, test_idx, cfg)
-    summary, curve = _train_with_curve(trainer, minutes, max_steps)
-    scores = evaluate_views(trainer.model, trainer.eval_data, cfg.model.eval_num_rays_per_chunk)
-    intr = trainer.eval_data.intrinsics[0]
-    return {"scene": scene, "preset": preset, "test_psnr": scores.mean_psnr, "test_ssim": scores.mean_ssim,
-            "iterations": summary.steps, "train_seconds": round(summary.seconds, 3),
-            "rays_per_s": round(_rays_per_s(trainer), 1), "curve": curve,
-            "stop_reason": summary.reason.value, "device": str(trainer.device),
-            "views": {"train": len(train_idx), "test": len(test_idx)},
-            "resolution": [intr.width, intr.height]}
+    work = Path(args.work)
+    source_sha = nerf_source_sha()  # before training: the files may change while a long run goes on
+    scale = args.image_scale if args.image_scale is not None else (REAL_SCALE if args.scene in REAL_SCENES else 1.0)
+    scene, train_idx, test_idx, split = load_scene(args.scene, work, Path(args.data) if args.data else None,
+                                                   dict(scene_overrides or {}))
+    train, held = build_datasets(scene, train_idx, test_idx, scale)
+    load_before = _loadavg()
+    trainer, summary, points, warm = train_ours(args.preset, train, held, args.minutes, args.max_steps,
+                                                args.device, scale, eval_rays)
+    scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    intr = held.intrinsics[0]
+    result = {"scene": args.scene, "preset": args.preset, "test_psnr": scores.mean_psnr,
+              "test_ssim": scores.mean_ssim, "iterations": summary.steps, "train_seconds": round(summary.seconds, 3),
+              "rays_per_s": round(_rays_per_s(trainer), 1), "curve": [[s, p] for _, s, p, _ in points],
+              "curve_cpu": [[c, p] for _, _, p, c in points], "train_cpu_seconds": round(sum(trainer.step_cpu_seconds), 3),
+              "curve_steps": [[n, s, p] for n, s, p, _ in points], "stop_reason": summary.reason.value, "device": str(trainer.device),
+              "views": {"train": len(train_idx), "test": len(test_idx)}, "resolution": [intr.width, intr.height],
+              "image_scale": scale, "split": split, "warmup_seconds": warm,
+              "warmup": "Trainer.warm_up() before timing (one untimed forward/backward: JIT load, allocator)",
+              "peak_rss_mb": round(rss, 1), "torch_threads": _torch_threads(),
+              "eval_rays": trainer.cfg.eval_rays, "seed": trainer.cfg.seed,
+              "preset_config": dataclasses.asdict(trainer.cfg.model), "nerf_source_sha256": source_sha,
+              "load": {"before": load_before, "after_ours": _loadavg()}}
+    if not getattr(args, "no_render_times", False):
+        result["render_ms"] = render_times(trainer, scene, test_idx)
+    del trainer
+    if args.vs == "nerfstudio":
+        from cloudstudio.bench.nerfstudio import add_nerfstudio
+        add_nerfstudio(result, args, scene, train, held, train_idx, test_idx, work)
+    return result
+
+
+def _torch_threads() -> int:
+    import torch
+    return torch.get_num_threads()
 
 
 def draw_curve(result: dict, png: Path) -> bool:
@@ -159,9 +300,15 @@ def draw_curve(result: dict, png: Path) -> bool:
     matplotlib.use("Agg")  # headless: no display needed
     import matplotlib.pyplot as plt
 
-    secs, psnrs = zip(*result["curve"])
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot([s / 60 for s in secs], psnrs, marker="o", label=f"cloudstudio {result['preset']}")
+    series = [(f"cloudstudio {result['preset']}", result["curve"])]
+    if "nerfstudio" in result:
+        series.append(("nerfstudio 1.1.5 nerfacto", result["nerfstudio"]["curve"]))
+    if "equal_iterations" in result:
+        series.append(("cloudstudio nerfacto (equal iterations)", result["equal_iterations"]["ours_curve"]))
+    for label, curve in series:
+        secs, psnrs = zip(*curve)
+        ax.plot([s / 60 for s in secs], psnrs, marker="o", markersize=3, label=label)
     ax.set_xlabel("training time (min)")
     ax.set_ylabel("held-out PSNR (dB, fixed rays)")
     ax.set_title(f"{result['scene']}: test PSNR {result['test_psnr']:.2f} dB after {result['iterations']} steps")
@@ -174,10 +321,22 @@ def draw_curve(result: dict, png: Path) -> bool:
 
 
 def print_table(result: dict) -> None:
-    rows = [("scene", result["scene"]), ("preset", result["preset"]), ("device", result["device"]),
-            ("iterations", str(result["iterations"])), ("train seconds", f"{result['train_seconds']:.1f}"),
-            ("rays/s", f"{result['rays_per_s']:.0f}"), ("test PSNR (dB)", f"{result['test_psnr']:.2f}"),
-            ("test SSIM", f"{result['test_ssim']:.4f}"), ("stopped by", result["stop_reason"])]
+    rows = [("scene", result["scene"]), ("preset", result["preset"]), ("resolution", "x".join(map(str, result["resolution"]))),
+            ("device", result["device"]), ("iterations", str(result["iterations"])),
+            ("train seconds", f"{result['train_seconds']:.1f}"), ("rays/s", f"{result['rays_per_s']:.0f}"),
+            ("test PSNR (dB)", f"{result['test_psnr']:.2f}"), ("test SSIM", f"{result['test_ssim']:.4f}"),
+            ("peak RSS (MB)", f"{result['peak_rss_mb']:.0f}"), ("stopped by", result["stop_reason"])]
+    rows += [(f"render {k} (ms)", f"{v:.0f}") for k, v in result.get("render_ms", {}).items()]
+    if "vs" in result:
+        vs, ns = result["vs"], result["nerfstudio"]
+        ratio = vs["time_to_nerfstudio_psnr_ratio"]
+        ns_psnr = f"{vs['nerfstudio_psnr']:.2f} after {vs['nerfstudio_seconds']:.0f} s, {ns['iterations']} it"
+        rows += [("nerfstudio PSNR (dB)", ns_psnr),
+                 ("time-to-nerfstudio ratio", "never" if ratio is None else f"{ratio:.3f}")]
+    if "equal_iterations" in result:
+        eq = result["equal_iterations"]
+        rows += [("equal-iteration max |dPSNR|", f"{eq['max_abs_psnr_diff_db']:.2f} dB"),
+                 ("s/iter ours : nerfstudio", f"{eq['ours_s_per_iter']:.2f} : {eq['nerfstudio_s_per_iter']:.2f}")]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
@@ -190,8 +349,7 @@ def main(args, scene_overrides: dict | None = None, eval_rays: int | None = None
     keep = args.work is not None
     work = Path(args.work) if keep else Path(tempfile.mkdtemp(prefix="bench-nerf-"))
     try:
-        result = run_bench(args.scene, args.preset, args.minutes, args.max_steps, work,
-                           getattr(args, "device", "auto"), scene_overrides, eval_rays)
+        result = run_bench(argparse_copy(args, work=str(work)), scene_overrides, eval_rays)
     finally:
         if not keep:
             shutil.rmtree(work, ignore_errors=True)
@@ -206,3 +364,8 @@ def main(args, scene_overrides: dict | None = None, eval_rays: int | None = None
         else:
             print("matplotlib is not installed: no PNG drawn", file=sys.stderr)
     return 0
+
+
+def argparse_copy(args, **changes):
+    import argparse
+    return argparse.Namespace(**{**vars(args), **changes})
