@@ -57,9 +57,10 @@ class Phase(enum.Enum):
 
 @dataclass(frozen=True)
 class RenderLoopConfig:
-    # 80 ms still = about five display frames without a mouse event; leaves ~70 ms of the issue's
-    # 150 ms rest-to-first-image target for the 1/8 render (to be measured by the UI benchmark).
-    rest_ms: int = 80
+    # 50 ms still = three display frames without a mouse event (mouse drags report at ~60 Hz).
+    # bench editor measured 80 ms: 170 ms from the last move to the 1/8 image (78 ms render), over
+    # the 150 ms; 50 ms leaves ~100 ms of that target for the 1/8 render.
+    rest_ms: int = 50
     ladder: tuple[int, ...] = (8, 4, 2, 1)
 
     def __post_init__(self) -> None:

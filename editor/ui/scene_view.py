@@ -66,7 +66,7 @@ class SceneView:
     """The SceneWidget and its render loop (see module docstring)."""
 
     def __init__(self, window: gui.Window, worker: FieldWorker, state, on_error,
-                 max_side: int = 320, rest_ms: int = 80) -> None:
+                 max_side: int = 320, rest_ms: int = rl.RenderLoopConfig.rest_ms) -> None:
         self.window, self.worker, self.state, self.on_error = window, worker, state, on_error
         self.widget = gui.SceneWidget()
         self.widget.scene = rendering.Open3DScene(window.renderer)
