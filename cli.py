@@ -13,45 +13,13 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from cloudstudio import __version__
+from cloudstudio.io.progress_bars import StageBars
 
 EPILOG = """Typical use:
   cloudstudio demo                         build the demo room and reconstruct its cameras
   cloudstudio ingest room.mp4 -o myroom    phone video (or photo folder) -> project
   cloudstudio bench sfm --scene synthetic --json sfm.json
 """
-
-
-class StageBars:
-    """progress(stage, done, total) -> one tqdm bar per stage on stderr (main thread only)."""
-
-    LABELS = {"capture": "Extracting frames", "features": "Finding features",
-              "matching": "Matching frames", "mapping": "Finding camera positions",
-              "render": "Rendering the demo room"}
-
-    def __init__(self, enabled: bool = True) -> None:
-        self.enabled = enabled
-        self.stage: str | None = None
-        self.bar = None
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        from tqdm import tqdm
-        if stage != self.stage:
-            self.close()
-            self.stage = stage
-            label = stage.split(":", 1)[1] if ":" in stage else self.LABELS.get(stage, stage)
-            self.bar = tqdm(total=total, desc=label, unit="pair" if stage == "matching" else "frame",
-                            file=sys.stderr, dynamic_ncols=True, leave=True)
-        if self.bar is not None:
-            self.bar.total = total
-            self.bar.n = done
-            self.bar.refresh()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
 
 
 def _cmd_ingest(args: argparse.Namespace) -> int:

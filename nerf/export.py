@@ -8,7 +8,7 @@ otherwise. Capture coordinates throughout (the frame of the project's cameras).
 ``progress(stage, done, total)``: stage is "render:Rendering views" while views render (done =
 views so far), then "fuse:Building the mesh" / "fuse:Cleaning the points" and
 "write:Writing <file>" with (0, 1) -> (1, 1); the text after ":" is a label for a progress bar
-(cli.StageBars shows it). Thread affinity: the caller's thread; when ``cancel`` (threading.Event)
+(io.progress_bars.StageBars shows it). Thread affinity: the caller's thread; when ``cancel`` (threading.Event)
 is set the export stops after the current view and raises ``ExportCancelled``; nothing is written.
 """
 

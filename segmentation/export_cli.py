@@ -27,7 +27,6 @@ One object (``export_object``), in capture coordinates like every export:
 from __future__ import annotations
 
 import argparse
-import sys
 import threading
 from pathlib import Path
 
@@ -59,31 +58,6 @@ def add_parsers(sub) -> None:
     p.set_defaults(func=cmd_export)
 
 
-class _Bars:
-    """progress(stage, done, total) -> one tqdm bar per stage (label after ':'), main thread only."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled, self.stage, self.bar = enabled, None, None
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        from tqdm import tqdm
-
-        if stage != self.stage:
-            self.close()
-            self.stage = stage
-            self.bar = tqdm(total=total, desc=stage.split(":", 1)[-1], file=sys.stderr, dynamic_ncols=True,
-                            unit="view" if stage.startswith("render") else "step")
-        self.bar.total, self.bar.n = total, done
-        self.bar.refresh()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
-
-
 def cmd_export(args: argparse.Namespace) -> int:
     from cloudstudio.io.export import check_export, format_of
     from cloudstudio.nerf.export import ExportSettings, export_scene
@@ -91,7 +65,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     fmt = args.fmt or (format_of(args.out) if args.out else "ply")
     check_export(args.what, fmt)
     settings = ExportSettings(views=args.views or None, scale=args.scale, voxel=args.voxel, device=args.device)
-    bars = _Bars(not args.quiet)
+    from cloudstudio.io.progress_bars import StageBars
+    bars = StageBars(not args.quiet)
     try:
         if args.object is None:
             out = export_scene(args.project, args.what, fmt, args.out, settings, bars)
