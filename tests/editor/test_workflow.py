@@ -2,31 +2,24 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
 import pytest
 from cloudstudio.editor import workflow
 from cloudstudio.nerf import checkpoint as ckpt
-from cloudstudio.nerf.config import HashGridConfig, ProposalNetConfig
 from cloudstudio.nerf.trainer import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]  # tests/
 
 
 def _tiny(max_steps: int) -> TrainConfig:
-    cfg = TrainConfig.for_preset("cpu-fast", device="cpu", max_steps=max_steps)
-    m = cfg.model
-    m.field.grid = HashGridConfig(num_levels=4, log2_hashmap_size=10, base_res=8, max_res=64)
-    m.field.hidden_dim = m.field.hidden_dim_color = 16
-    m.field.appearance_embed_dim = 4
-    m.proposal_nets = (ProposalNetConfig(num_levels=2, log2_hashmap_size=8, max_res=16, hidden_dim=8),
-                       ProposalNetConfig(num_levels=2, log2_hashmap_size=8, max_res=32, hidden_dim=8))
-    m.sampler.num_proposal_samples_per_ray = (16, 8)
-    m.sampler.num_nerf_samples_per_ray = 8
-    m.train_num_rays_per_batch = 128
-    m.steps_per_eval_batch = 0
-    m.steps_per_save = 0
-    cfg.eval_rays = 128
-    return cfg
+    """tests/nerf/test_trainer.py's tiny cpu-fast config (one definition for the tests)."""
+    spec = importlib.util.spec_from_file_location("_tt_workflow", ROOT / "nerf" / "test_trainer.py")
+    tt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tt)
+    return tt.tiny_config(max_steps=max_steps)
 
 
 def test_an_ingested_demo_project_is_reused(tmp_path: Path, monkeypatch) -> None:
