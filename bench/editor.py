@@ -88,7 +88,8 @@ def _script(train_s: float, shots: Path) -> list[dict]:
 class _Recorder:
     """Called once per main-loop iteration (main thread): gaps per phase, motion, memory."""
 
-    def __init__(self) -> None:
+    def __init__(self, stall_traces: Path | None = None) -> None:
+        self.stall_traces = open(stall_traces, "w") if stall_traces else None  # noqa: SIM115
         self.phase = "start"
         self.gaps: dict[str, list[float]] = {}
         self.moves: dict[str, int] = {}
@@ -115,6 +116,14 @@ class _Recorder:
                                 "jobs": [s.title for s in editor.state.jobs if s.active],
                                 "rendering": editor.view.loop.phase.value == "rendering"})
         self.last = now
+        if self.stall_traces is not None:
+            # faulthandler's watchdog is a C thread: it dumps every thread's stack even while
+            # another thread holds the GIL, which is what tells a GIL stall from a render one
+            import faulthandler
+            faulthandler.cancel_dump_traceback_later()
+            self.stall_traces.write(f"--- tick at {now:.3f} phase {self.phase}\n")
+            self.stall_traces.flush()
+            faulthandler.dump_traceback_later(0.1, file=self.stall_traces)
         moved = editor.view.stats.frames_with_motion
         self.moves[self.phase] = self.moves.get(self.phase, 0) + moved - self.moved_before
         self.moved_before = moved
@@ -173,7 +182,7 @@ def main(args) -> int:
     shots.mkdir(parents=True, exist_ok=True)
     load_before = _loadavg()
     editor = build_editor(project, "en", args.field_size)
-    rec = _Recorder()
+    rec = _Recorder(Path(args.stall_traces) if args.stall_traces else None)
     script = ScriptRunner(editor, _script(args.train_seconds, shots))
     script._start_mark = lambda a: rec.set_phase(a["phase"], editor)  # the bench's own action
     t0 = time.perf_counter()

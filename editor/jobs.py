@@ -23,6 +23,12 @@ ETA: elapsed × remaining / done since the job's first report with done > 0 (lin
 run at a steady rate once started, and the start-up time before the first step is excluded).
 A report with a different ``total`` starts a new stage (ingest: frames, then matched pairs, ...):
 the estimate restarts from it, since one stage's rate says nothing about the next's.
+Priority: a worker lowers its own scheduling priority first (:func:`lower_thread_priority`,
+``JobRunner(nice=10)``), before it creates any thread of its own, so the OpenMP team torch starts
+for it inherits the value. On a 2-core machine a training job (2 torch threads), a preview bake and
+the field render otherwise compete with the GUI's main thread and llvmpipe's render threads on
+equal terms; measured with the editor bench, the main loop then stalled up to 480 ms.
+
 Times in seconds from an injected monotonic clock. Progress posts are throttled to one per
 ``min_interval_s`` (default 0.05 s: a training loop reports every step, the window needs ~20 Hz),
 except the first, the last (done >= total) and any whose message changed.
@@ -41,6 +47,20 @@ from typing import Any, Protocol
 
 from cloudstudio.editor import i18n
 from cloudstudio.io.errors import UserError
+
+
+def lower_thread_priority(nice: int) -> bool:
+    """Raise the calling thread's nice value by ``nice`` (Linux: per thread; threads it creates
+    later inherit it). Never raises: False where the OS does not support it. Any thread."""
+    import os
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return False
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
+    except (OSError, AttributeError):
+        return False
+    return True
 
 
 class Bridge(Protocol):
@@ -304,8 +324,9 @@ class JobRunner:
 
     def __init__(self, bridge: Bridge, on_event: Callable[[JobEvent], None], *,
                  clock: Callable[[], float] = time.monotonic, min_interval_s: float = 0.05,
-                 language: str = i18n.DEFAULT_LANGUAGE) -> None:
+                 language: str = i18n.DEFAULT_LANGUAGE, nice: int = 0) -> None:
         self._bridge = bridge
+        self._nice = nice
         self._on_event = on_event
         self._clock = clock
         self._min_interval_s = min_interval_s
@@ -334,6 +355,7 @@ class JobRunner:
 
     def _work(self, ctx: JobContext, title: str, fn: Callable[[JobContext], Any]) -> None:
         """Runs on the worker thread."""
+        lower_thread_priority(self._nice)
         try:
             result = fn(ctx)
         except Cancelled:

@@ -61,12 +61,30 @@ def has_checkpoint(model_dir: Path | str) -> bool:
 
 def load_checkpoint(model_dir: Path | str, map_location: str = "cpu") -> dict[str, Any]:
     """The state dict of model_dir/checkpoint.pt, loaded with weights_only=True."""
-    import torch
-
     path = Path(model_dir) / CHECKPOINT_NAME
     if not path.is_file():
         raise ProjectError(f"There is no trained model in '{model_dir}' ({path.name} is missing).",
                            "Run `cloudstudio train` on the project first.")
+    return load_state_file(path, map_location)
+
+
+def save_state_file(path: Path | str, state: dict[str, Any]) -> Path:
+    """``torch.save`` of ``state`` (tensors, numbers, strings, lists, dicts) to ``path``,
+    atomically; the training process's model snapshots (nerf.train_process) use it."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(dict(state, format=FORMAT), buf)
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
+
+
+def load_state_file(path: Path | str, map_location: str = "cpu") -> dict[str, Any]:
+    """A state file written by ``save_state_file`` / ``save_checkpoint``, loaded with
+    weights_only=True (no class is ever unpickled)."""
+    import torch
+
+    path = Path(path)
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several unrelated types for a damaged file

@@ -61,10 +61,24 @@ class TrainedModel:
     @classmethod
     def load(cls, model_dir: Path | str, device: str = "auto") -> TrainedModel:
         """The latest checkpoint of model_dir (PROJECT/model)."""
-        from cloudstudio.nerf.trainer import TrainConfig, resolve_device
+        from cloudstudio.nerf.trainer import resolve_device
         dev = resolve_device(device)
-        state = ckpt.load_checkpoint(model_dir, map_location=str(dev))
-        cfg = TrainConfig.from_json(state["config_json"], f"{model_dir}/{ckpt.CHECKPOINT_NAME}")
+        return cls.from_state(ckpt.load_checkpoint(model_dir, map_location=str(dev)), dev,
+                              f"{model_dir}/{ckpt.CHECKPOINT_NAME}")
+
+    @classmethod
+    def load_file(cls, path: Path | str, device: str = "auto") -> TrainedModel:
+        """A model state file (a checkpoint, or a training process's snapshot, nerf.train_process)."""
+        from cloudstudio.nerf.trainer import resolve_device
+        dev = resolve_device(device)
+        return cls.from_state(ckpt.load_state_file(path, map_location=str(dev)), dev, str(path))
+
+    @classmethod
+    def from_state(cls, state: dict, dev: torch.device, where: str) -> TrainedModel:
+        """From a state dict holding config_json, num_images, to_model, step, model (and
+        scene_fit); ``where`` names its file in error messages."""
+        from cloudstudio.nerf.trainer import TrainConfig
+        cfg = TrainConfig.from_json(state["config_json"], where)
         from cloudstudio.nerf.scenefit import SceneFit, nerfacto_fit, resolved_config
         fit = SceneFit.from_dict(state["scene_fit"]) if "scene_fit" in state else nerfacto_fit(cfg.model)
         aabb = None if fit.aabb is None else torch.tensor(fit.aabb, dtype=torch.float32).reshape(2, 3)

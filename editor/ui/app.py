@@ -62,8 +62,14 @@ def build_editor(project: Path | None, lang: str, field_max_side: int = 320):
     from cloudstudio.editor.ui import recent
     from cloudstudio.editor.ui.window import EditorWindow
     from open3d.visualization import gui
+    from cloudstudio.editor.preload import start_preload
+    # the GIL's switch interval bounds how long the main loop waits when a worker holds the GIL
+    # (5 ms by default, paid again at every handoff a worker wins): 1 ms measured fewer and
+    # shorter main-loop stalls while training (bench/editor.py)
+    sys.setswitchinterval(0.001)
     gui.Application.instance.initialize()
     editor = EditorWindow(language=lang, field_max_side=field_max_side)
+    start_preload()
     chosen = recent.choose_project(project)
     if chosen is not None:
         try:

@@ -42,6 +42,8 @@ def add_bench_parser(bsub) -> None:
                    help="folder for editor-en.png / editor-es.png")
     b.add_argument("--field-size", type=int, default=320, help="longest side of the full field render")
     b.add_argument("--work", default=None, help="copy the project here first (default: a temp folder)")
+    b.add_argument("--stall-traces", default=None, metavar="FILE",
+                   help="write every thread's stack here whenever the main loop stalls > 100 ms")
     b.set_defaults(func=cmd_bench_editor)
 
 

@@ -7,7 +7,8 @@ chunk. Results and errors go back through the Bridge: ``on_done(result)`` / ``on
 on the main thread. A queue and Events, no shared flags, no polling.
 
 Thread affinity: ``submit``, ``cancel_all`` and ``close`` from the main thread; task functions
-run on the worker thread and must not touch widgets or the EditorState.
+run on the worker thread and must not touch widgets or the EditorState. ``nice``: the worker's
+priority below the main thread's (editor.jobs.lower_thread_priority).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from cloudstudio.editor.jobs import Bridge
+from cloudstudio.editor.jobs import Bridge, lower_thread_priority
 
 
 @dataclass
@@ -32,8 +33,9 @@ class _Task:
 class FieldWorker:
     """A single render thread fed by a FIFO of tasks."""
 
-    def __init__(self, bridge: Bridge, name: str = "field-render") -> None:
+    def __init__(self, bridge: Bridge, name: str = "field-render", nice: int = 0) -> None:
         self._bridge = bridge
+        self._nice = nice
         self._queue: queue.SimpleQueue[_Task | None] = queue.SimpleQueue()
         self._live: list[_Task] = []  # queued or running, for cancel_all (main thread only)
         self._lock = threading.Lock()
@@ -65,6 +67,7 @@ class FieldWorker:
 
     def _loop(self) -> None:
         """Runs on the worker thread."""
+        lower_thread_priority(self._nice)
         while True:
             task = self._queue.get()
             if task is None:

@@ -139,6 +139,11 @@ class TrainPanel:
         self._baking, self._proxy_t = True, time.monotonic()
 
         def job(ctx):
+            # one torch thread (per calling thread with OpenMP): the bake runs beside training,
+            # and every extra runnable thread delays the GIL's return to the main loop
+            # (measured: 205-210 ms stalls during bakes with two)
+            import torch
+            torch.set_num_threads(1)
             return bake_proxy(tm, cams, scale=0.125, cancel=ctx.cancel_token,
                               progress=lambda d, t: ctx.progress(d, t))
 

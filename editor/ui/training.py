@@ -194,12 +194,15 @@ def label_job(project: Path) -> Callable[[JobContext], Path]:
 PROXY_CHUNK_RAYS = 2048  # see scene_view.VIEW_CHUNK_RAYS: the C++ hash grid holds the GIL per call
 
 
-def bake_proxy(tm, cameras, scale: float = 0.125, cancel=None, progress=None):
+def bake_proxy(tm, cameras, scale: float = 0.125, cancel=None, progress=None, min_accumulation: float = 0.9,
+               min_count: int = 2):
     """The viewport's proxy from a model snapshot: nerf.bake's point cloud, but rendered in small
     chunks (render_rgbd's default chunk held the GIL for seconds: measured 1.4-2.1 s main-loop
-    stalls by bench/editor.py) and without normals (the proxy is drawn unlit). None if cancelled."""
+    stalls by bench/editor.py) and without normals (the proxy is drawn unlit), merged by nerf.bake's
+    numpy voxel filter rather than Open3D's (which holds the GIL: 100-150 ms stalls). None if
+    cancelled."""
     import numpy as np
-    from cloudstudio.nerf.bake import BakeConfig, RGBDView, cloud_from_views
+    from cloudstudio.nerf.bake import RGBDView, quick_cloud_from_views
     from cloudstudio.nerf.render_api import render_view
     views = []
     for k, (intr, c2w) in enumerate(cameras):
@@ -213,4 +216,4 @@ def bake_proxy(tm, cameras, scale: float = 0.125, cancel=None, progress=None):
                               r.accumulation, small, np.asarray(c2w, np.float64)))
         if progress is not None:
             progress(k + 1, len(cameras))
-    return cloud_from_views(views, config=BakeConfig(normals=False))
+    return quick_cloud_from_views(views, min_accumulation, min_count=min_count)

@@ -15,6 +15,7 @@ Thread affinity: every method runs on the GUI main thread; workers only post thr
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -54,8 +55,10 @@ class EditorWindow:
         self.em = self.window.theme.font_size
         self.state = EditorState(language=language)
         self.bridge = GuiBridge(self.window)
-        self.runner = JobRunner(self.bridge, self._on_job_event, language=language)
-        self.worker = FieldWorker(self.bridge)
+        # priorities (editor.jobs.lower_thread_priority): the GUI thread first, then the field
+        # render the user waits for when the camera rests, then jobs (training, bakes, exports)
+        self.runner = JobRunner(self.bridge, self._on_job_event, language=language, nice=10)
+        self.worker = FieldWorker(self.bridge, nice=3)
         self.view = SceneView(self.window, self.worker, self.state,
                               lambda msg: self.show_error(self.tr("view.render_failed", error=msg), ""),
                               max_side=field_max_side)
@@ -297,18 +300,30 @@ class EditorWindow:
         return np.asarray(gui.Application.instance.render_to_image(self.view.widget.scene, fr.width, fr.height))
 
     def _run_captures(self) -> None:
-        from cloudstudio.editor.ui.exporting import save_png
+        """Grab due captures here (main thread); encode and write each PNG on a thread (a
+        1280x800 PNG takes ~150 ms to encode, a stall the bench measured) and post the result."""
         now = time.monotonic()
         for item in [c for c in self._captures if c[0] <= now]:
             self._captures.remove(item)
             _, path, on_saved = item
             try:
-                save_png(path, self._grab())
+                rgb = self._grab()
             except Exception as exc:  # noqa: BLE001 - shown as a dialog
                 self.report_exception(exc)
                 continue
-            if on_saved is not None:
-                on_saved(path)
+            threading.Thread(target=self._save_capture, args=(path, rgb, on_saved), daemon=True,
+                             name="save-png").start()
+
+    def _save_capture(self, path: Path, rgb: np.ndarray, on_saved) -> None:
+        """Runs on its own thread; reports back through the bridge."""
+        from cloudstudio.editor.ui.exporting import save_png
+        try:
+            save_png(path, rgb)
+        except Exception as exc:  # noqa: BLE001 - shown as a dialog
+            self.bridge.post(lambda exc=exc: self.report_exception(exc))
+            return
+        if on_saved is not None:
+            self.bridge.post(lambda: on_saved(path))
 
     # ---------------------------------------------------------------- loop, exit
     def tick(self) -> None:

@@ -241,3 +241,51 @@ def test_eta_restarts_when_the_stage_total_changes() -> None:
     assert etas[3] == (10, 100, None)
     assert etas[4] == (20, 100, 1.0 * 80 / 10)
     assert etas[5] == (30, 100, 2.0 * 70 / 20)
+
+
+def test_lower_thread_priority_lowers_only_the_calling_thread_and_its_children() -> None:
+    import os
+    import threading
+
+    from cloudstudio.editor.jobs import lower_thread_priority
+    main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    seen = {}
+
+    def worker() -> None:
+        seen["ok"] = lower_thread_priority(5)
+        seen["self"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        child = threading.Thread(target=lambda: seen.update(
+            child=os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+        child.start()
+        child.join()
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen["ok"] and seen["self"] == min(19, main_nice + 5) and seen["child"] == seen["self"]
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice
+    assert lower_thread_priority(0) is False
+
+
+def test_job_runner_runs_jobs_at_the_nice_it_was_given() -> None:
+    import os
+    import threading
+
+    from cloudstudio.editor.jobs import JobFinished, JobRunner, QueueBridge
+    bridge, events = QueueBridge(), []
+    runner = JobRunner(bridge, events.append, nice=7)
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    handle = runner.start("nice", lambda ctx: os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+    handle.join(10)
+    bridge.run_pending()
+    done = [e for e in events if isinstance(e, JobFinished)]
+    assert done and done[0].result == min(19, base + 7)
+
+
+def test_preload_imports_the_job_modules() -> None:
+    import sys
+
+    from cloudstudio.editor.preload import MODULES, preload
+    assert preload() == []
+    assert all(m in sys.modules for m in MODULES)
+    assert preload(("cloudstudio.no_such_module",)) == ["cloudstudio.no_such_module"]

@@ -22,7 +22,10 @@ from cloudstudio.nerf.bake import (
     cloud_from_views,
     distance_to_z,
     mesh_from_views,
+    quick_cloud_from_views,
     valid_pixels,
+    voxel_average,
+    voxel_average_reference,
 )
 
 ROOM_LO, ROOM_HI = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0])  # a 2 m cube room
@@ -163,6 +166,40 @@ def test_point_cloud_keep_filter_and_empty_input() -> None:
         v.accumulation[:] = 0.0
     empty = cloud_from_views(views, 0.9, voxel=0.05)
     assert len(empty) == 0 and empty.points.shape == (0, 3)
+
+
+@pytest.mark.parametrize("min_count", [1, 3])
+def test_voxel_average_matches_its_reference(min_count) -> None:
+    rng = np.random.default_rng(min_count)
+    pts = rng.normal(0, 0.3, (600, 3)) - [5.0, 0, 0]  # negative coordinates: floor, not truncation
+    cols = rng.integers(0, 256, (600, 3)).astype(np.uint8)
+    got_p, got_c = voxel_average(pts, cols, 0.2, min_count)
+    ref_p, ref_c = voxel_average_reference(pts, cols, 0.2, min_count)
+    assert len(got_p) == len(ref_p) > 10
+    np.testing.assert_allclose(got_p, ref_p, atol=1e-6)
+    np.testing.assert_array_equal(got_c, ref_c)
+
+
+def test_voxel_average_known_answer_and_density_filter() -> None:
+    pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.05, 0.07], [0.55, 0.0, 0.0], [-0.05, 0.0, 0.0]])
+    cols = np.array([[10, 20, 30], [30, 40, 50], [255, 255, 255], [0, 0, 0]], np.uint8)
+    p, c = voxel_average(pts, cols, 0.1, min_count=2)  # only voxel (0, 0, 0) holds two points
+    np.testing.assert_allclose(p, [[0.02, 0.03, 0.04]], atol=1e-7)
+    np.testing.assert_array_equal(c, [[20, 30, 40]])
+    assert len(voxel_average(pts, cols, 0.1)[0]) == 3
+    assert voxel_average(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), 0.1)[0].shape == (0, 3)
+
+
+def test_quick_cloud_lies_on_the_walls_and_drops_lone_floaters() -> None:
+    views = box_room_views()
+    rng = np.random.default_rng(1)
+    for v in views[:3]:
+        k = rng.random(v.distance.shape) < 0.002  # sparse floaters: alone in their voxel
+        v.distance[k] *= rng.uniform(0.3, 0.7, k.sum())
+    cloud = quick_cloud_from_views(views, 0.9, voxel=0.04)
+    assert len(cloud) > 2000 and cloud.normals is None
+    dist = box_distance(cloud.points.astype(np.float64))
+    assert np.mean(dist < 1e-5) > 0.85 and np.quantile(dist, 0.999) < 0.04
 
 
 # ------------------------------------------------------------------------------ mesh

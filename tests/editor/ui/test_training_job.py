@@ -64,17 +64,19 @@ def test_train_pause_cancel_resume(scene: Path) -> None:
 
 
 def test_proxy_bake_matches_nerf_bake(scene: Path) -> None:
-    # chunked rendering must not change the proxy: same cloud as nerf.bake's (normals off)
+    # chunked rendering must not change the proxy: the same cloud as nerf.bake's quick cloud of
+    # the views rendered the default way
     import numpy as np
     from cloudstudio.editor.ui.training import bake_proxy
-    from cloudstudio.nerf.bake import BakeConfig, bake_point_cloud
+    from cloudstudio.nerf.bake import quick_cloud_from_views, render_rgbd
     from cloudstudio.nerf.data import load_project_scene
     from cloudstudio.nerf.render_api import TrainedModel
     tm = TrainedModel.load(scene / "model", "cpu")       # written by the test above
     data = load_project_scene(scene)
     cams = list(zip(data.intrinsics, data.c2w))[:3]
-    ours = bake_proxy(tm, cams, scale=0.5)
-    ref = bake_point_cloud(tm, cams, scale=0.5, min_accumulation=0.9, config=BakeConfig(normals=False))
-    assert len(ours) == len(ref)
+    # (a 40-step model is nowhere opaque yet and its depth is noise: keep every pixel and voxel)
+    ours = bake_proxy(tm, cams, scale=0.5, min_accumulation=0.0, min_count=1)
+    ref = quick_cloud_from_views(render_rgbd(tm, cams, scale=0.5), min_accumulation=0.0, min_count=1)
+    assert len(ours) == len(ref) > 0
     np.testing.assert_allclose(ours.points, ref.points, atol=1e-5)
     np.testing.assert_array_equal(ours.colors, ref.colors)
