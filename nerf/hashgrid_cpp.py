@@ -33,6 +33,8 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).resolve().parent / "csrc" / "hashgrid.cpp"
+# one extension, two translation units: raykernels.cpp holds the fused sampler kernels (nerf/raykernels.py)
+SOURCES = (SOURCE, SOURCE.parent / "raykernels.cpp")
 _STATE: dict[str, object] = {"error": None, "build_seconds": None}
 _LOCK = threading.Lock()  # a UI thread and a trainer worker may both ask first
 _log = logging.getLogger(__name__)
@@ -51,13 +53,17 @@ def build_directory() -> Path:
 
 @functools.lru_cache(maxsize=1)
 def _source_hash() -> str:
-    return hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:10]
+    h = hashlib.sha256()
+    for src in SOURCES:
+        h.update(src.read_bytes())
+    return h.hexdigest()[:10]
 
 
 def missing_tools() -> str | None:
     """Why a JIT build cannot run here (no compiler / ninja / source), or None."""
-    if not SOURCE.is_file():
-        return f"C++ source {SOURCE} is missing (package data not installed)"
+    for src in SOURCES:
+        if not src.is_file():
+            return f"C++ source {src} is missing (package data not installed)"
     cxx = os.environ.get("CXX", "c++")
     if shutil.which(cxx) is None:
         return f"no C++ compiler ({cxx!r} not on PATH; install g++ or set CXX)"
@@ -91,7 +97,7 @@ def _load_once():
         _log.info("building the C++ hash grid in %s (first use on this machine, ~30-60 s)", folder)
     start = time.perf_counter()
     try:
-        module = load(name=name, sources=[str(SOURCE)],
+        module = load(name=name, sources=[str(src) for src in SOURCES],
                       extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"],
                       build_directory=str(folder), verbose=False)
     except Exception as exc:  # compiler errors, missing headers, link errors: fall back

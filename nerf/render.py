@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import torch
 
+from cloudstudio.nerf import raykernels
+
 TAU_MAX = 1e4
 
 
@@ -45,7 +47,13 @@ def weights_and_transmittance(densities: torch.Tensor, deltas: torch.Tensor) -> 
 
 
 def render_weights(densities: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
-    """Rendering weights (n_rays, n_samples) from densities and step lengths."""
+    """Rendering weights (n_rays, n_samples) from densities and step lengths.
+
+    Without gradients on CPU float tensors this is one fused pass (nerf/raykernels.py, the same
+    arithmetic to float rounding, tested); otherwise ``weights_and_transmittance``."""
+    if raykernels.usable(densities, deltas):
+        _check(densities, deltas)
+        return raykernels.render_weights(densities, deltas, TAU_MAX)
     return weights_and_transmittance(densities, deltas)[0]
 
 

@@ -21,6 +21,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from cloudstudio.nerf import raykernels
 from cloudstudio.nerf.rays import RayBundle, RaySamples
 from cloudstudio.nerf.render import render_weights
 
@@ -78,21 +79,31 @@ def pdf_bins(bins: torch.Tensor, weights: torch.Tensor, num_samples: int, strati
     """Resample (n_rays, num_samples + 1) sorted bin edges from the histogram (bins, weights)."""
     if bins.shape[:-1] != weights.shape[:-1] or bins.shape[-1] != weights.shape[-1] + 1:
         raise ValueError(f"bins {tuple(bins.shape)} must be weights {tuple(weights.shape)} + 1 edge")
-    w = torch.clamp(weights.detach(), min=0.0) + histogram_padding
+    n_bins = num_samples + 1
+    lead = weights.shape[:-1]
+    u = torch.linspace(0.0, 1.0 - 1.0 / n_bins, n_bins, device=bins.device, dtype=bins.dtype).expand(*lead, n_bins)
+    if stratified:
+        shape = (*lead, 1) if single_jitter else (*lead, n_bins)
+        u = u + torch.rand(shape, device=bins.device, generator=generator).to(bins.dtype) / n_bins
+    else:
+        u = u + 0.5 / n_bins
+    u = u.contiguous()
+    bins, weights = bins.detach(), weights.detach()
+    if bins.ndim == 2 and raykernels.usable(bins, weights, u):
+        return raykernels.invert_cdf(bins, weights, u, histogram_padding, eps)
+    return invert_cdf_torch(bins, weights, u, histogram_padding, eps)
+
+
+def invert_cdf_torch(bins: torch.Tensor, weights: torch.Tensor, u: torch.Tensor, histogram_padding: float,
+                     eps: float) -> torch.Tensor:
+    """The torch reference of pdf_bins' resampling at u (..., B): sorted bins (..., B)."""
+    w = torch.clamp(weights, min=0.0) + histogram_padding
     total = w.sum(-1, keepdim=True)
     pad = torch.relu(eps - total)  # an all-zero, unpadded ray becomes uniform
     w = w + pad / w.shape[-1]
     pdf = w / (total + pad)
     cdf = torch.clamp(torch.cumsum(pdf, -1), max=1.0)
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf], -1)
-    n_bins = num_samples + 1
-    u = torch.linspace(0.0, 1.0 - 1.0 / n_bins, n_bins, device=bins.device).expand(*cdf.shape[:-1], n_bins)
-    if stratified:
-        shape = (*cdf.shape[:-1], 1) if single_jitter else (*cdf.shape[:-1], n_bins)
-        u = u + torch.rand(shape, device=bins.device, generator=generator) / n_bins
-    else:
-        u = u + 0.5 / n_bins
-    u = u.contiguous()
     inds = torch.searchsorted(cdf.contiguous(), u, side="right")
     below = torch.clamp(inds - 1, 0, bins.shape[-1] - 1)
     above = torch.clamp(inds, 0, bins.shape[-1] - 1)

@@ -327,6 +327,11 @@ std::vector<torch::Tensor> backward(torch::Tensor grad_out, torch::Tensor x, tor
 
 }  // namespace
 
+// nerf/csrc/raykernels.cpp (same extension): fused sampler / input-mapping kernels.
+torch::Tensor pdf_bins_cpu(torch::Tensor bins, torch::Tensor weights, torch::Tensor u, double padding, double eps);
+torch::Tensor render_weights_cpu(torch::Tensor density, torch::Tensor deltas, double tau_max);
+std::vector<torch::Tensor> spatial_cpu(torch::Tensor positions, int64_t mode, torch::Tensor aabb);
+
 // The kernels touch no Python object, so they run without the GIL: a GUI main thread (or any
 // other Python thread) keeps running while a worker trains or renders. Arguments are converted
 // before, and results after, the release (pybind11 call_guard scope).
@@ -334,5 +339,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "hash grid forward (N,3) -> (N, L*F)",
         py::call_guard<py::gil_scoped_release>());
   m.def("backward", &backward, "hash grid backward -> [grad_x or None, grad_table or None]",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("pdf_bins", &pdf_bins_cpu, "PDF resampling of bins (R,S+1) by weights (R,S) at u (R,B) -> (R,B)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("render_weights", &render_weights_cpu, "volume rendering weights of density, deltas (R,S)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("spatial", &spatial_cpu, "positions (n,3) -> [unit-cube x (n,3) masked, inside (n,)]",
         py::call_guard<py::gil_scoped_release>());
 }
