@@ -24,8 +24,10 @@ Measures:
   steps (all threads of this process), psnr], ...], the steadier clock on a shared machine.
 - ``test_psnr`` / ``test_ssim``: means over every held-out image rendered in full at the end.
 - ``rays_per_s``: batch size / median step time (steps after the first 4).
-- ``render_ms``: one full frame at 80x60 (the preview), 320x240 and 640x480 from the first held-out
-  pose (``render_api.render_view`` on a snapshot; median of 3 after one untimed render).
+- ``render_ms``: one frame at 80x60, 320x240 and 640x480 from the first held-out pose
+  (``render_api.render_view`` on a snapshot; median of 5 after one untimed render), and
+  "80x60_preview": the 80x60 frame at render quality "preview" (fewer samples per ray), timed
+  alternately with the full 80x60 one.
 - ``peak_rss_mb``: ru_maxrss of this process after our run (includes the loaded images).
 - ``--vs nerfstudio`` (bench/nerfstudio.py): nerfstudio 1.1.5's nerfacto on the same pixels and
   split, run AFTER ours in the same invocation (sequential, never concurrent), measured on the same
@@ -57,6 +59,7 @@ REAL_SCENES = ("cup", "figurine")
 REAL_SCALE = 0.5
 CURVE_POINTS = 20  # periodic evaluations over the budget (plus one at the end)
 RENDER_SIZES = ((80, 60), (320, 240), (640, 480))
+PREVIEW_SIZE = (80, 60)  # also rendered at quality "preview" (render_ms "80x60_preview")
 JSON_KEYS = ("scene", "preset", "test_psnr", "test_ssim", "iterations", "train_seconds", "rays_per_s", "curve")
 
 
@@ -203,8 +206,10 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
     return trainer, summary, points, warm
 
 
-def render_times(trainer, scene, test_idx: list[int]) -> dict[str, float]:
-    """Milliseconds of one full frame per RENDER_SIZES entry (median of 3 after one warm render)."""
+def render_times(trainer, scene, test_idx: list[int], repeats: int = 5) -> dict[str, float]:
+    """Milliseconds of one frame per RENDER_SIZES entry ("WxH", quality "full") and of the 80x60
+    preview ("80x60_preview", render quality "preview"): median of ``repeats`` after one warm
+    render; full and preview renders alternate so both see the same machine load."""
     from cloudstudio.nerf.render_api import TrainedModel, render_view
 
     tm = TrainedModel.from_trainer(trainer)
@@ -212,13 +217,17 @@ def render_times(trainer, scene, test_idx: list[int]) -> dict[str, float]:
     out = {}
     for w, h in RENDER_SIZES:
         small = intr.scaled(w / intr.width, h / intr.height)
-        render_view(tm, small, c2w)
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            render_view(tm, small, c2w)
-            times.append(time.perf_counter() - t0)
-        out[f"{w}x{h}"] = round(1000 * statistics.median(times), 1)
+        qualities = ("full", "preview") if (w, h) == PREVIEW_SIZE else ("full",)
+        times: dict[str, list[float]] = {q: [] for q in qualities}
+        for q in qualities:
+            render_view(tm, small, c2w, quality=q)
+        for _ in range(repeats):
+            for q in qualities:
+                t0 = time.perf_counter()
+                render_view(tm, small, c2w, quality=q)
+                times[q].append(time.perf_counter() - t0)
+        for q, ts in times.items():
+            out[f"{w}x{h}" + ("" if q == "full" else "_preview")] = round(1000 * statistics.median(ts), 1)
     return out
 
 

@@ -86,6 +86,10 @@ class SamplerConfig:
     use_proposal_weight_anneal: bool = True
     proposal_weights_anneal_slope: float = 10.0
     proposal_weights_anneal_max_num_iters: int = 1000
+    # not nerfstudio's: a render with quality "preview" (render_api.render_view) uses this fraction
+    # of every level's samples (cpu-fast 80x60 on bench-room: 0.5 -> -0.19 dB against the photos,
+    # 40 dB against the full render; bench/nerf.py render_ms "80x60_preview")
+    preview_sample_fraction: float = 0.5
 
 
 @dataclass

@@ -170,11 +170,25 @@ class NerfactoModel(nn.Module):
         return RayBundle(origins, directions, torch.full((n,), self.cfg.near_plane, device=origins.device),
                          torch.full((n,), self.cfg.far_plane, device=origins.device), camera_indices)
 
-    def forward(self, rays: RayBundle, generator: torch.Generator | None = None) -> RenderOutputs:
+    def sample_counts(self, quality: str = "full") -> tuple[tuple[int, ...], int]:
+        """(proposal samples per level, final samples) per ray for render quality "full" (the
+        config's) or "preview" (each times ``sampler.preview_sample_fraction``, at least 4)."""
+        s = self.cfg.sampler
+        if quality == "full":
+            return tuple(s.num_proposal_samples_per_ray), s.num_nerf_samples_per_ray
+        if quality != "preview":
+            raise ValueError(f"render quality must be 'full' or 'preview', got {quality!r}")
+        f = s.preview_sample_fraction
+        scale = lambda n: max(4, round(n * f))  # noqa: E731
+        return tuple(scale(n) for n in s.num_proposal_samples_per_ray), scale(s.num_nerf_samples_per_ray)
+
+    def forward(self, rays: RayBundle, generator: torch.Generator | None = None,
+                num_samples: tuple[tuple[int, ...], int] | None = None) -> RenderOutputs:
+        """Render ``rays``; ``num_samples`` (from ``sample_counts``) overrides the sample counts."""
         if self.training and rays.camera_indices is not None and self.camera_opt.mode != "off":
             o, d = self.camera_opt.apply_to_rays(rays.origins, rays.directions, rays.camera_indices)
             rays = RayBundle(o, d, rays.nears, rays.fars, rays.camera_indices)
-        samples, weights_list, samples_list = self.sampler(rays, self.density_fns(), generator)
+        samples, weights_list, samples_list = self.sampler(rays, self.density_fns(), generator, num_samples)
         cams = None if rays.camera_indices is None else rays.camera_indices[:, None]
         sigma, rgb = self._field(samples.positions(), samples.directions(), cams)
         weights = render_weights(sigma, samples.deltas)
@@ -230,15 +244,18 @@ def ray_box_interval(origins: torch.Tensor, directions: torch.Tensor, aabb: torc
 
 
 @torch.no_grad()
-def render_in_chunks(model: NerfactoModel, rays: RayBundle, chunk: int | None = None) -> RenderOutputs:
+def render_in_chunks(model: NerfactoModel, rays: RayBundle, chunk: int | None = None,
+                     quality: str = "full") -> RenderOutputs:
     """Eval-mode render of any number of rays, ``chunk`` rays at a time (default: the config's
     eval_num_rays_per_chunk) so memory stays bounded; identical to one big call (tested).
+    ``quality`` "preview" uses fewer samples (``NerfactoModel.sample_counts``).
     The caller's train/eval mode is restored afterwards."""
     chunk = chunk or model.cfg.eval_num_rays_per_chunk
+    counts = model.sample_counts(quality)
     was_training = model.training
     model.eval()
     try:
-        parts = [model(rays[i:i + chunk]) for i in range(0, len(rays), chunk)]
+        parts = [model(rays[i:i + chunk], num_samples=counts) for i in range(0, len(rays), chunk)]
     finally:
         model.train(was_training)
     return RenderOutputs(rgb=torch.cat([p.rgb for p in parts]), accumulation=torch.cat([p.accumulation for p in parts]),

@@ -105,8 +105,10 @@ class TrainedModel:
 
 
 def render_view(tm: TrainedModel, intr: Intrinsics, c2w: np.ndarray, chunk: int | None = None,
-                cancel: threading.Event | None = None) -> RenderedView | None:
-    """Render the camera (intr, capture-frame c2w); None when ``cancel`` was set meanwhile."""
+                cancel: threading.Event | None = None, quality: str = "full") -> RenderedView | None:
+    """Render the camera (intr, capture-frame c2w); None when ``cancel`` was set meanwhile.
+    ``quality`` "preview" takes fewer samples per ray (``NerfactoModel.sample_counts``; a cheaper,
+    slightly softer image for a moving viewport), "full" the trained configuration."""
     intr = intr.without_distortion()
     o, d = camera_rays(intr, tm.pose_to_model(c2w))
     dev = tm.device
@@ -116,7 +118,7 @@ def render_view(tm: TrainedModel, intr: Intrinsics, c2w: np.ndarray, chunk: int 
     for i in range(0, len(rays), chunk):
         if cancel is not None and cancel.is_set():
             return None
-        out = render_in_chunks(tm.model, rays[i:i + chunk], chunk)
+        out = render_in_chunks(tm.model, rays[i:i + chunk], chunk, quality)
         rgb.append(out.rgb)
         depth.append(out.depth)
         acc.append(out.accumulation)

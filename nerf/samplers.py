@@ -164,21 +164,26 @@ class ProposalNetworkSampler:
         self._steps_since_update += 1
 
     def __call__(self, rays: RayBundle, density_fns: Sequence[DensityFn],
-                 generator: torch.Generator | None = None) -> tuple[RaySamples, list[torch.Tensor], list[RaySamples]]:
-        """Returns (final samples, weights per proposal level, samples per proposal level)."""
+                 generator: torch.Generator | None = None, num_samples: tuple[tuple[int, ...], int] | None = None
+                 ) -> tuple[RaySamples, list[torch.Tensor], list[RaySamples]]:
+        """Returns (final samples, weights per proposal level, samples per proposal level).
+        ``num_samples`` (proposal counts, final count) overrides the configured counts for this
+        call only (the preview render quality)."""
+        props, final = num_samples if num_samples is not None else (self.num_proposal_samples, self.num_nerf_samples)
         n_prop = len(self.num_proposal_samples)
+        if len(props) != n_prop:
+            raise ValueError(f"{len(props)} proposal sample counts for {n_prop} proposal levels")
         if len(density_fns) != n_prop:
             raise ValueError(f"{len(density_fns)} density functions for {n_prop} proposal levels")
         strat = self.training
         updated = self._steps_since_update > self.update_schedule(self._step) or self._step < 10
         weights_list: list[torch.Tensor] = []
         samples_list: list[RaySamples] = []
-        samples = initial_samples(rays, self.num_proposal_samples[0], self.initial_sampler, strat,
-                                  self.single_jitter, generator)
+        samples = initial_samples(rays, props[0], self.initial_sampler, strat, self.single_jitter, generator)
         for level in range(n_prop + 1):
             if level > 0:
-                n = self.num_proposal_samples[level] if level < n_prop else self.num_nerf_samples
-                annealed = torch.pow(weights_list[-1], self.anneal)
+                n = props[level] if level < n_prop else final
+                annealed = weights_list[-1] if self.anneal == 1.0 else torch.pow(weights_list[-1], self.anneal)
                 samples = pdf_samples(samples, annealed, n, strat, self.single_jitter, self.histogram_padding,
                                       generator)
             if level < n_prop:

@@ -105,3 +105,33 @@ def test_random_background_is_refused_not_silently_replaced() -> None:
     cfg.background_color = "random"
     with pytest.raises(ValueError, match="random"):
         NerfactoModel(cfg, num_images=1)
+
+
+def test_preview_sample_counts_are_the_configured_fraction() -> None:
+    from cloudstudio.nerf.config import preset
+    model = NerfactoModel(preset("cpu-fast"), num_images=1)
+    assert model.sample_counts("full") == ((64, 32), 24)
+    assert model.sample_counts("preview") == ((32, 16), 12)  # 0.5 of each level
+    model.cfg.sampler.preview_sample_fraction = 0.01
+    assert model.sample_counts("preview") == ((4, 4), 4)  # never below 4 samples
+    with pytest.raises(ValueError, match="quality"):
+        model.sample_counts("draft")
+
+
+def test_preview_render_is_the_full_render_of_a_model_configured_with_its_samples() -> None:
+    # the preview path changes only the sample counts: a model whose config already has the
+    # preview's counts renders the same pixels at quality "full" (same weights, same rays)
+    torch.manual_seed(4)
+    model = NerfactoModel(_tiny_cfg(), num_images=2)
+    cfg_small = _tiny_cfg()
+    cfg_small.sampler.num_proposal_samples_per_ray, cfg_small.sampler.num_nerf_samples_per_ray = (16, 8), 4
+    small = NerfactoModel(cfg_small, num_images=2)
+    small.load_state_dict(model.state_dict())
+    rays = _rays(model, 40)
+    preview = render_in_chunks(model, rays, chunk=16, quality="preview")
+    full_small = render_in_chunks(small, rays, chunk=16)
+    for a, b in ((preview.rgb, full_small.rgb), (preview.depth, full_small.depth),
+                 (preview.accumulation, full_small.accumulation)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    full = render_in_chunks(model, rays, chunk=16)
+    assert not torch.equal(full.rgb, preview.rgb)  # the full render really uses more samples

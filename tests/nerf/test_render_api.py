@@ -167,3 +167,15 @@ def test_cli_train_resumes_a_project_records_the_stage_and_refuses_another_prese
     # the fixture's model was trained on the scene's own 9-view split, the project has 10 train views
     with pytest.raises(ProjectError, match="other cameras"):
         Trainer(tiny_config(), build_trainer(proj, tiny_config()).train_data, None, root / "model").resume()
+
+
+def test_preview_quality_renders_a_frame_and_equals_full_at_fraction_one(trained) -> None:
+    _root, scene, t = trained
+    tm = TrainedModel.from_trainer(t)
+    i = scene.test_indices[0]
+    full = render_view(tm, scene.intrinsics[i], scene.c2w[i])
+    preview = render_view(tm, scene.intrinsics[i], scene.c2w[i], quality="preview")
+    assert preview.rgb.shape == full.rgb.shape and np.isfinite(preview.rgb).all()
+    tm.model.cfg.sampler.preview_sample_fraction = 1.0  # the preview's only change is the sample count
+    same = render_view(tm, scene.intrinsics[i], scene.c2w[i], quality="preview")
+    np.testing.assert_array_equal(same.rgb, full.rgb)
