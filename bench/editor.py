@@ -12,10 +12,11 @@ DISPLAY is unset), on a COPY of PROJECT (training writes PROJECT/model), driven 
    (it saves its checkpoint); quit.
 
 Figures (JSON, --json, default bench/results/editor.json): loop_gap_ms {median, p99, max} for the
-training phase and for the idle phase; proxy_fps_orbit; field rungs [{divisor, size,
+training phase, for the idle orbit and for the screenshots + language switch (while training); proxy_fps_orbit; field rungs [{divisor, size,
 seconds_from_move, render_seconds, during_training}]; rest_to_first_ms / rest_to_full_ms (the
-first still-camera ladder, no training); peak_rss_gb (ru_maxrss of this process) and rss_gb
-sampled each second; loadavg before and after; device; steps trained. Absolute times depend on
+first still-camera ladder, no training); peak_rss_gb (ru_maxrss of this process), rss_gb
+sampled each second, and the sum with the training process's (training runs in a child process,
+nerf.train_process); loadavg before and after; device; steps trained. Absolute times depend on
 the machine and its load: quote them with the loadavg.
 """
 
@@ -39,15 +40,28 @@ def _loadavg() -> str:
         return "n/a"
 
 
-def _rss_gb() -> float:
-    """Resident memory of this process from /proc (Linux; 0 elsewhere), in 10^9 bytes."""
+def _rss_gb(pid: int | str = "self") -> float:
+    """Resident memory of a process from /proc (Linux; 0 elsewhere), in 10^9 bytes."""
     try:
-        for line in Path("/proc/self/status").read_text().splitlines():
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) * 1024 / 1e9
     except OSError:
         pass
     return 0.0
+
+
+def _children_rss_gb() -> float:
+    """Resident memory of this process's direct children (the training process), 10^9 bytes."""
+    me, total = os.getpid(), 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == me:
+            total += _rss_gb(stat.parent.name)
+    return total
 
 
 def _ensure_display() -> subprocess.Popen | None:
@@ -78,7 +92,10 @@ def _script(train_s: float, shots: Path) -> list[dict]:
             {"do": "mark", "phase": "orbit"}, {"do": "orbit", "degrees": 90, "seconds": 3.0},
             {"do": "mark", "phase": "after_orbit"}, {"do": "wait_field", "level": "full", "timeout": 600},
             {"do": "mark", "phase": "training"}, {"do": "train", "snapshot_every_s": 10.0},
-            *bursts, {"do": "screenshot", "path": str(shots / "editor-en.png")},
+            *bursts,
+            # the screenshots and the language switch are user actions, not training: their
+            # main-loop gaps are reported apart (loop_gap_ms_shots), training still running
+            {"do": "mark", "phase": "shots"}, {"do": "screenshot", "path": str(shots / "editor-en.png")},
             {"do": "language", "lang": "es"}, {"do": "wait", "seconds": 0.5},
             {"do": "screenshot", "path": str(shots / "editor-es.png")},
             {"do": "mark", "phase": "end"}, {"do": "cancel_training"}, {"do": "wait_jobs", "timeout": 300},
@@ -96,6 +113,7 @@ class _Recorder:
         self.t_phase: dict[str, float] = {}
         self.last = time.perf_counter()
         self.rss: list[float] = []
+        self.rss_children: list[float] = []
         self.t_rss = 0.0
         self.moved_before = 0
         self.rung_index: dict[str, int] = {}
@@ -129,6 +147,7 @@ class _Recorder:
         self.moved_before = moved
         if now - self.t_rss >= 1.0:
             self.rss.append(_rss_gb())
+            self.rss_children.append(_children_rss_gb())
             self.t_rss = now
 
 
@@ -155,6 +174,7 @@ def _figures(rec: _Recorder, editor, t_train: float | None, steps: int) -> dict:
     return {
         "loop_gap_ms_training": _stats(rec.gaps.get("training", [])),
         "loop_gap_ms_orbit": _stats(rec.gaps.get("orbit", [])),
+        "loop_gap_ms_shots": _stats(rec.gaps.get("shots", [])),
         "proxy_fps_orbit": round(rec.moves.get("orbit", 0) / orbit_s, 1) if orbit_s > 0 else None,
         # from the orbit's last camera move (so the rest_ms debounce is included) to the image
         "rest_to_first_ms": round(after[0]["seconds_from_move"] * 1000, 1) if after else None,
@@ -162,7 +182,10 @@ def _figures(rec: _Recorder, editor, t_train: float | None, steps: int) -> dict:
         if after and after[-1]["divisor"] == 1 else None,
         "loop_gap_ms_after_orbit_render": _stats(rec.gaps.get("after_orbit", [])),
         "rungs": rungs, "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 3),
-        "rss_gb_max_sampled": round(max(rec.rss), 3) if rec.rss else None, "steps_trained": steps,
+        "rss_gb_max_sampled": round(max(rec.rss), 3) if rec.rss else None,
+        # the editor plus its training process, sampled together each second
+        "rss_gb_with_training_process_max": round(max(a + b for a, b in zip(rec.rss, rec.rss_children)), 3)
+        if rec.rss else None, "steps_trained": steps,
         "rest_ms": editor.view.loop.config.rest_ms, "field_max_side": editor.view.max_side,
         "stalls_over_100ms": len(rec.stalls),
         "worst_stalls": sorted(rec.stalls, key=lambda s: -s["ms"])[:8],

@@ -23,11 +23,10 @@ ETA: elapsed × remaining / done since the job's first report with done > 0 (lin
 run at a steady rate once started, and the start-up time before the first step is excluded).
 A report with a different ``total`` starts a new stage (ingest: frames, then matched pairs, ...):
 the estimate restarts from it, since one stage's rate says nothing about the next's.
-Priority: a worker lowers its own scheduling priority first (:func:`lower_thread_priority`,
-``JobRunner(nice=10)``), before it creates any thread of its own, so the OpenMP team torch starts
-for it inherits the value. On a 2-core machine a training job (2 torch threads), a preview bake and
-the field render otherwise compete with the GUI's main thread and llvmpipe's render threads on
-equal terms; measured with the editor bench, the main loop then stalled up to 480 ms.
+Priority: ``JobRunner(nice=N)`` runs its jobs N below the caller (:func:`lower_thread_priority`,
+before the job creates any thread of its own, so the OpenMP team torch starts for it inherits the
+value). The editor leaves it at 0: its worker threads share the GUI's GIL, and a low-priority
+thread holding the GIL without CPU stalls the main loop (measured, see nerf.train_process).
 
 Times in seconds from an injected monotonic clock. Progress posts are throttled to one per
 ``min_interval_s`` (default 0.05 s: a training loop reports every step, the window needs ~20 Hz),
@@ -251,6 +250,12 @@ class JobContext:
     @property
     def cancelled(self) -> bool:
         return self.cancel_token.is_set()
+
+    @property
+    def pause_requested(self) -> bool:
+        """True once the job was paused (the next progress report will block until resumed);
+        a job driving another process tells it to pause first (editor.ui.training)."""
+        return not self._running.is_set() and not self.cancel_token.is_set()
 
     def check_cancelled(self) -> None:
         """Raise Cancelled if the job was cancelled; block here while it is paused."""

@@ -282,6 +282,38 @@ def bake_point_cloud(tm, cameras: Sequence[Camera], scale: float = 0.5, min_accu
     return cloud_from_views(views, min_accumulation, voxel, config, keep)
 
 
+PROXY_CHUNK_RAYS = 2048  # small chunks: a render of a big chunk ran long between GIL releases
+
+
+def bake_proxy(tm, cameras: Sequence[Camera], scale: float = 0.125, cancel: threading.Event | None = None,
+               progress: Progress | None = None, min_accumulation: float = 0.9,
+               min_count: int = 2) -> BakedCloud | None:
+    """The editor's live proxy from a model snapshot: ``quick_cloud_from_views`` of the views
+    rendered at ``scale`` in small chunks, no normals (the proxy is drawn unlit). During training
+    the training process bakes it (nerf.train_process), so none of this runs beside the GUI's
+    main loop; the editor bakes it itself only for a model it opens. None if cancelled."""
+    from cloudstudio.nerf.render_api import render_view
+    views = []
+    for k, (intr, c2w) in enumerate(cameras):
+        small = intr.without_distortion()
+        small = small.scaled(max(1, round(intr.width * scale)) / intr.width,
+                             max(1, round(intr.height * scale)) / intr.height)
+        r = render_view(tm, small, np.asarray(c2w, np.float64), chunk=PROXY_CHUNK_RAYS, cancel=cancel)
+        if r is None:
+            return None
+        views.append(RGBDView(np.clip(r.rgb * 255 + 0.5, 0, 255).astype(np.uint8), r.depth,
+                              r.accumulation, small, np.asarray(c2w, np.float64)))
+        if progress is not None:
+            progress(k + 1, len(cameras))
+    return quick_cloud_from_views(views, min_accumulation, min_count=min_count)
+
+
+def proxy_cameras(cameras: Sequence[Camera], n: int) -> list[Camera]:
+    """Up to ``n`` cameras spread evenly over the capture order (the proxy's views)."""
+    cams = list(cameras)
+    return cams[:: max(1, len(cams) // max(1, n))][:n]
+
+
 # ------------------------------------------------------------------------------ mesh
 def mesh_from_views(views: Sequence[RGBDView], min_accumulation: float = 0.9, voxel: float | None = None,
                     config: BakeConfig = BakeConfig(), watertight: bool = True,

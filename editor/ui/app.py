@@ -57,19 +57,21 @@ def _gui_available() -> str | None:
     return None
 
 
+# The GIL's switch interval: a thread that wants the GIL waits this long before it forces the
+# holder to let go. The main loop takes the GIL back many times a tick (every Python callback
+# Open3D makes), each time behind the field-render thread's Python between torch calls, so the
+# waits add up (a convoy); Python's default is 5 ms.
+SWITCH_INTERVAL_S = 0.0005
+
+
 def build_editor(project: Path | None, lang: str, field_max_side: int = 320):
     """Initialise Open3D's Application and open the editor window (main thread)."""
     from cloudstudio.editor.ui import recent
     from cloudstudio.editor.ui.window import EditorWindow
     from open3d.visualization import gui
-    from cloudstudio.editor.preload import start_preload
-    # the GIL's switch interval bounds how long the main loop waits when a worker holds the GIL
-    # (5 ms by default, paid again at every handoff a worker wins): 1 ms measured fewer and
-    # shorter main-loop stalls while training (bench/editor.py)
-    sys.setswitchinterval(0.001)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     gui.Application.instance.initialize()
     editor = EditorWindow(language=lang, field_max_side=field_max_side)
-    start_preload()
     chosen = recent.choose_project(project)
     if chosen is not None:
         try:

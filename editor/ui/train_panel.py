@@ -1,10 +1,12 @@
 """Train panel: preset, Start / Pause / Resume / Cancel, live loss and PSNR plot.
 
-Training runs in a JobRunner worker (editor.ui.training.train_job); metrics and model snapshots
-arrive through the bridge. Each snapshot goes to the viewport (the field re-renders) and, at most
-every ``proxy_every_s``, into a bake job (training.bake_proxy: nerf.bake's cloud at 1/8
-resolution over up to ``proxy_views`` capture cameras) whose cloud replaces the SfM points as the proxy. The plot is a
-numpy image (editor.ui.plot), redrawn at most every ``plot_every_s``. Main thread only.
+Training runs in its own process, driven by a JobRunner worker (editor.ui.training.train_job);
+metrics, model snapshots and proxy clouds arrive through the bridge. Each snapshot goes to the
+viewport (the field re-renders); every ``proxy_every_s`` the training process bakes a proxy
+(nerf.bake.bake_proxy: a cloud at 1/8 resolution over up to ``proxy_views`` capture cameras) that
+replaces the SfM points. A model opened without training gets its proxy from a bake job here
+(``refresh_proxy``). The plot is a numpy image (editor.ui.plot), redrawn at most every
+``plot_every_s``. Main thread only.
 """
 
 from __future__ import annotations
@@ -76,11 +78,12 @@ class TrainPanel:
                 and self.app.state.job(self.handle.job_id).active:
             return self.handle
         settings = TrainSettings(preset=app.state.preset, max_steps=max_steps, minutes=minutes, fresh=fresh,
-                                 snapshot_every_s=snapshot_every_s, early_stop=early_stop)
+                                 snapshot_every_s=snapshot_every_s, early_stop=early_stop,
+                                 proxy_every_s=self.proxy_every_s, proxy_views=self.proxy_views)
         self.samples = []
-        self.handle = app.start_job("stage.train",
-                                    train_job(app.project, settings, app.bridge, self.add_samples,
-                                              app.set_snapshot), lambda r: self._finished(r, on_finished))
+        job = train_job(app.project, settings, app.bridge, self.add_samples,
+                        lambda tm: app.set_snapshot(tm, bake_proxy=False), self.show_proxy)
+        self.handle = app.start_job("stage.train", job, lambda r: self._finished(r, on_finished))
         self._update_buttons()
         return self.handle
 
@@ -127,13 +130,40 @@ class TrainPanel:
     def last_step(self) -> int:
         return self.samples[-1].step if self.samples else 0
 
+    def show_proxy(self, points, colors) -> None:
+        """A new proxy cloud (from the training process or a bake job): draw it, offer it for
+        export; ignored while it is too sparse to be better than the SfM points."""
+        if len(points) >= self.min_proxy_points:
+            self.app.view.set_points("proxy", points, colors, size=3.0)
+            self.app.panels["export"].proxy = (points, colors)
+
+    def _saved_proxy(self, tm) -> bool:
+        """Show the proxy the training process saved for this very model (same step), if any:
+        opening a trained project then needs no bake (a bake beside the first field renders
+        stalled the window 0.5-1 s)."""
+        from cloudstudio.nerf.train_process import PROXY_NAME, ProtocolError, load_proxy
+        path = None if self.app.project is None else self.app.project / "model" / PROXY_NAME
+        if path is None or not path.is_file():
+            return False
+        try:
+            points, colors, step = load_proxy(path)
+        except ProtocolError:
+            return False
+        if step != tm.step:
+            return False
+        self.show_proxy(points, colors)
+        self._proxy_t = time.monotonic()
+        return True
+
     def refresh_proxy(self, tm) -> None:
         """Bake a new proxy from snapshot `tm` unless one is baking or the last is recent."""
         if self._baking or time.monotonic() - self._proxy_t < self.proxy_every_s:
             return
-        from cloudstudio.editor.ui.training import bake_proxy
+        if self._saved_proxy(tm):
+            return
+        from cloudstudio.nerf.bake import bake_proxy, proxy_cameras
         cams = list(self.app.view.cameras)
-        cams = cams[:: max(1, len(cams) // self.proxy_views)][: self.proxy_views]
+        cams = proxy_cameras(cams, self.proxy_views)
         if not cams:
             return
         self._baking, self._proxy_t = True, time.monotonic()
@@ -149,9 +179,8 @@ class TrainPanel:
 
         def done(cloud) -> None:
             self._baking = False
-            if cloud is not None and len(cloud.points) >= self.min_proxy_points:
-                self.app.view.set_points("proxy", cloud.points, cloud.colors, size=3.0)
-                self.app.panels["export"].proxy = (cloud.points, cloud.colors)
+            if cloud is not None:
+                self.show_proxy(cloud.points, cloud.colors)
         self._bake_id = self.app.start_job("stage.bake", job, done).job_id
 
     def tick(self) -> None:

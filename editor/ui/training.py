@@ -1,15 +1,22 @@
 """Training and ingest as editor jobs (GUI-free): what the train and project panels start.
 
 ``train_job(project, settings, bridge, on_metrics, on_snapshot)`` returns a job function for
-``JobRunner.start``. On the worker thread it builds the project's trainer (the same way as
-`cloudstudio train`: resume from PROJECT/model unless ``fresh``), runs it and reports:
+``JobRunner.start``. The worker thread starts the project's training in a process of its own
+(nerf.train_process: the same trainer as `cloudstudio train`, resuming PROJECT/model unless
+``fresh``; in-process training held the GIL the window needs, see that module), reads its events
+and reports:
 - ``ctx.progress(step, total)``: the progress bar and ETA of the jobs row;
-- ``on_metrics(list[Sample])`` through the bridge, at most every ``metrics_every_s`` (the plot);
+- ``on_metrics(list[Sample])`` through the bridge, every ``metrics_every_s`` (the plot);
 - ``on_snapshot(TrainedModel)`` through the bridge every ``snapshot_every_s`` and at the end:
-  a copy of the weights the viewport renders and bakes from while training goes on.
-Pause: the job handle's pause blocks the worker inside its next progress report (between two
-steps). Cancel: the trainer is told to stop after the current step and saves its checkpoint, then
-the job ends as cancelled; a cancelled run resumes where it stopped.
+  the weights the viewport renders from while training goes on (loaded from the process's
+  snapshot file on this worker thread);
+- ``on_proxy(points, colors)`` through the bridge every ``proxy_every_s`` and at the end: the
+  viewport's proxy cloud, baked by the training process (so no bake runs beside the GUI).
+Pause: the job handle's pause is passed on to the process (it stops between two steps) and the
+worker blocks in its next progress report until resumed. Cancel: the process stops after the
+current step and saves its checkpoint, then the job ends as cancelled; a cancelled run resumes
+where it stopped. Failures in the process come back as its error event (a UserError keeps its
+what/fix); a process that dies without one becomes a UserError naming its log.
 
 ``ingest_job(source, out)`` wraps io.ingest.ingest; its stage reports become progress with a
 locale key as message (stage.extract, stage.sfm), and Cancel stops it cleanly (ingest builds in a temp folder).
@@ -19,9 +26,6 @@ Thread affinity: the returned functions run on a JobRunner worker; the callbacks
 
 from __future__ import annotations
 
-import contextlib
-import json
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +43,8 @@ class TrainSettings:
     device: str = "auto"
     snapshot_every_s: float = 10.0
     metrics_every_s: float = 0.2
+    proxy_every_s: float = 30.0    # the training process bakes the viewport's proxy this often (< 0: never)
+    proxy_views: int = 12
     early_stop: bool = True
 
 
@@ -72,85 +78,76 @@ def _config(project: Path, settings: TrainSettings):
     return cfg
 
 
-class _Reporter:
-    """The trainer's on_progress: progress, throttled metrics and snapshots (worker thread)."""
-
-    def __init__(self, ctx: JobContext, trainer, settings: TrainSettings, bridge: Bridge,
-                 on_metrics: Callable[[list[Sample]], None], on_snapshot: Callable[[Any], None]) -> None:
-        self.ctx, self.trainer, self.settings, self.bridge = ctx, trainer, settings, bridge
-        self.on_metrics, self.on_snapshot = on_metrics, on_snapshot
-        self.buffer: list[Sample] = []
-        self.t_metrics = self.t_snapshot = time.monotonic()
-
-    def __call__(self, p) -> None:
-        self.buffer.append(Sample(p.step, p.loss, p.psnr, p.eval_psnr))
-        now = time.monotonic()
-        if now - self.t_metrics >= self.settings.metrics_every_s:
-            self.flush_metrics()
-        if now - self.t_snapshot >= self.settings.snapshot_every_s:
-            self.snapshot()
-        try:
-            self.ctx.progress(p.step, p.total_steps)
-        except Cancelled:
-            self.trainer.control.cancel()  # stop after this step; run() saves the checkpoint
-
-    def flush_metrics(self) -> None:
-        samples, self.buffer = self.buffer, []
-        self.t_metrics = time.monotonic()
-        if samples:
-            self.bridge.post(lambda: self.on_metrics(samples))
-
-    def snapshot(self) -> None:
-        from cloudstudio.nerf.render_api import TrainedModel
-        tm = TrainedModel.from_trainer(self.trainer)
-        self.t_snapshot = time.monotonic()
-        self.bridge.post(lambda: self.on_snapshot(tm))
+def _samples(rows: list[list]) -> list[Sample]:
+    nan = float("nan")
+    return [Sample(int(r[0]), nan if r[1] is None else float(r[1]), nan if r[2] is None else float(r[2]),
+                   None if r[3] is None else float(r[3])) for r in rows]
 
 
 def train_job(project: Path, settings: TrainSettings, bridge: Bridge,
               on_metrics: Callable[[list[Sample]], None],
-              on_snapshot: Callable[[Any], None]) -> Callable[[JobContext], dict]:
-    """A JobRunner job that trains `project` (see the module docstring); its result is the
-    stage record (reason, steps, seconds, held-out PSNR)."""
+              on_snapshot: Callable[[Any], None],
+              on_proxy: Callable[[Any, Any], None] | None = None) -> Callable[[JobContext], dict]:
+    """A JobRunner job that trains `project` in its own process (nerf.train_process; see the
+    module docstring); its result is the stage record (reason, steps, seconds, held-out PSNR)."""
     project = Path(project)
 
     def job(ctx: JobContext) -> dict:
         import shutil
 
-        from cloudstudio.io.project import PROJECT_FILE, Project
-        from cloudstudio.nerf.cli_commands import build_trainer
-        from cloudstudio.nerf.trainer import CallbackPoint, StopReason, TrainControl
+        from cloudstudio.io.errors import UserError
+        from cloudstudio.nerf.render_api import TrainedModel
+        from cloudstudio.nerf.train_process import TrainProcess, load_proxy
         ctx.progress(0, None, "")
         if settings.fresh and (project / "model").exists():
             shutil.rmtree(project / "model")
         cfg = _config(project, settings)
-        trainer = build_trainer(project, cfg, TrainControl())
-        resumed = trainer.resume()
-        proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None
-        stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
-        reporter = _Reporter(ctx, trainer, settings, bridge, on_metrics, on_snapshot)
+        proc = TrainProcess.start(project, cfg.to_json(), project / "logs" / "train-process.log",
+                                  settings.snapshot_every_s, settings.metrics_every_s,
+                                  proxy_every_s=settings.proxy_every_s if on_proxy else -1.0,
+                                  proxy_views=settings.proxy_views)
+        cancelled, outcome = False, None
         try:
-            with stage as record:
-                if proj is not None:
-                    log = proj.logger()
-                    log.info("train (editor): resumed=%s at step %d, config %s", resumed,
-                             trainer.step_count, json.dumps(json.loads(cfg.to_json())))
-                    trainer.add_callback(CallbackPoint.AFTER_EVAL, lambda t, step: log.info(
-                        "train: step %d, %.1f s, held-out PSNR %.3f dB", step, t.train_seconds,
-                        t.last_eval_psnr))
-                ctx.check_cancelled()
-                summary = trainer.run(reporter)
-                record.update(reason=summary.reason.value, steps=summary.steps,
-                              train_seconds=round(summary.seconds, 1), eval_psnr=summary.eval_psnr,
-                              preset=cfg.preset, editor=True)
+            for ev in proc.events():
+                kind = ev["event"]
+                if kind == "progress":
+                    samples = _samples(ev["samples"])
+                    bridge.post(lambda s=samples: on_metrics(s))
+                    if cancelled:
+                        continue
+                    try:
+                        if ctx.pause_requested:
+                            proc.send("pause")
+                            ctx.progress(ev["step"], ev["total"])  # blocks until resumed
+                            proc.send("resume")
+                        else:
+                            ctx.progress(ev["step"], ev["total"])
+                    except Cancelled:
+                        cancelled = True  # the process stops after this step and saves
+                        proc.send("cancel")
+                elif kind == "snapshot":
+                    tm = TrainedModel.load_file(ev["path"], settings.device)
+                    bridge.post(lambda tm=tm: on_snapshot(tm))
+                elif kind == "proxy" and on_proxy is not None:
+                    points, colors, _step = load_proxy(ev["path"])
+                    bridge.post(lambda p=points, c=colors: on_proxy(p, c))
+                elif kind in ("done", "error"):
+                    outcome = ev
         finally:
-            if proj is not None:
-                proj.close_log()
-        reporter.flush_metrics()
-        reporter.snapshot()
-        if summary.reason is StopReason.CANCELLED:
+            if outcome is None:
+                proc.send("cancel")  # this thread is failing: never leave the process running
+            code = proc.wait(60.0)
+        if outcome is None:
+            raise UserError(f"Training stopped unexpectedly (exit code {code}).",
+                            f"The last checkpoint is kept: press Train to go on from it. Details are in "
+                            f"{proc.log_path}.")
+        if outcome["event"] == "error":
+            if outcome.get("user"):
+                raise UserError(outcome["what"], outcome.get("fix", ""))
+            raise RuntimeError(f"{outcome['what']}\n{outcome.get('detail', '')}")
+        if outcome["record"].get("reason") == "cancelled":
             raise Cancelled()
-        return dict(record)
+        return dict(outcome["record"])
 
     return job
 
@@ -189,31 +186,3 @@ def label_job(project: Path) -> Callable[[JobContext], Path]:
         return scene.save(project)
 
     return job
-
-
-PROXY_CHUNK_RAYS = 2048  # see scene_view.VIEW_CHUNK_RAYS: the C++ hash grid holds the GIL per call
-
-
-def bake_proxy(tm, cameras, scale: float = 0.125, cancel=None, progress=None, min_accumulation: float = 0.9,
-               min_count: int = 2):
-    """The viewport's proxy from a model snapshot: nerf.bake's point cloud, but rendered in small
-    chunks (render_rgbd's default chunk held the GIL for seconds: measured 1.4-2.1 s main-loop
-    stalls by bench/editor.py) and without normals (the proxy is drawn unlit), merged by nerf.bake's
-    numpy voxel filter rather than Open3D's (which holds the GIL: 100-150 ms stalls). None if
-    cancelled."""
-    import numpy as np
-    from cloudstudio.nerf.bake import RGBDView, quick_cloud_from_views
-    from cloudstudio.nerf.render_api import render_view
-    views = []
-    for k, (intr, c2w) in enumerate(cameras):
-        small = intr.without_distortion()
-        small = small.scaled(max(1, round(intr.width * scale)) / intr.width,
-                             max(1, round(intr.height * scale)) / intr.height)
-        r = render_view(tm, small, np.asarray(c2w, np.float64), chunk=PROXY_CHUNK_RAYS, cancel=cancel)
-        if r is None:
-            return None
-        views.append(RGBDView(np.clip(r.rgb * 255 + 0.5, 0, 255).astype(np.uint8), r.depth,
-                              r.accumulation, small, np.asarray(c2w, np.float64)))
-        if progress is not None:
-            progress(k + 1, len(cameras))
-    return quick_cloud_from_views(views, min_accumulation, min_count=min_count)

@@ -22,9 +22,15 @@ from cloudstudio.io.cameras import Intrinsics, opencv_to_opengl, opengl_to_openc
 
 
 def c2w_from_view_matrix(view: np.ndarray) -> np.ndarray:
-    """Open3D view matrix (4,4) world->camera, OpenGL axes -> c2w (4,4) float64, OpenCV axes."""
+    """Open3D view matrix (4,4) world->camera, OpenGL axes -> c2w (4,4) float64, OpenCV axes.
+
+    Inverted as the rigid transform it is (R^T, -R^T t) with an exact last row 0 0 0 1: a general
+    inverse of Open3D's float32 matrix left ~3e-8 in that row, which pose checks reject."""
     view = np.asarray(view, np.float64).reshape(4, 4)
-    return opengl_to_opencv(np.linalg.inv(view))
+    inv = np.eye(4)
+    inv[:3, :3] = view[:3, :3].T
+    inv[:3, 3] = -view[:3, :3].T @ view[:3, 3]
+    return opengl_to_opencv(inv)
 
 
 def view_matrix_from_c2w(c2w: np.ndarray) -> np.ndarray:

@@ -55,10 +55,12 @@ class EditorWindow:
         self.em = self.window.theme.font_size
         self.state = EditorState(language=language)
         self.bridge = GuiBridge(self.window)
-        # priorities (editor.jobs.lower_thread_priority): the GUI thread first, then the field
-        # render the user waits for when the camera rests, then jobs (training, bakes, exports)
-        self.runner = JobRunner(self.bridge, self._on_job_event, language=language, nice=10)
-        self.worker = FieldWorker(self.bridge, nice=3)
+        # Threads here share the GUI's GIL, so they keep the GUI's priority: a lower one made the
+        # main thread wait for the GIL behind a thread that got no CPU (bench/editor.py traces,
+        # 200-250 ms stalls). Training, the one long CPU-bound job, runs in its own process at
+        # a lower priority instead (nerf.train_process).
+        self.runner = JobRunner(self.bridge, self._on_job_event, language=language)
+        self.worker = FieldWorker(self.bridge)
         self.view = SceneView(self.window, self.worker, self.state,
                               lambda msg: self.show_error(self.tr("view.render_failed", error=msg), ""),
                               max_side=field_max_side)
@@ -205,11 +207,13 @@ class EditorWindow:
             return TrainedModel.load(model_dir)
         self.start_job("stage.render", job, self.set_snapshot)
 
-    def set_snapshot(self, tm) -> None:
-        """A trained model (loaded or a training snapshot): render it, refresh the proxy."""
+    def set_snapshot(self, tm, bake_proxy: bool = True) -> None:
+        """A trained model (loaded or a training snapshot): render it and, unless the training
+        process sends proxies itself (``bake_proxy=False``), bake a new proxy from it."""
         self.view.set_field(tm)
         self.panels["export"].snapshot = tm
-        self.panels["train"].refresh_proxy(tm)
+        if bake_proxy:
+            self.panels["train"].refresh_proxy(tm)
 
     # ---------------------------------------------------------------- jobs, errors
     def start_job(self, title_key: str, fn, on_done: Callable[[Any], None] | None = None):

@@ -280,12 +280,3 @@ def test_job_runner_runs_jobs_at_the_nice_it_was_given() -> None:
     bridge.run_pending()
     done = [e for e in events if isinstance(e, JobFinished)]
     assert done and done[0].result == min(19, base + 7)
-
-
-def test_preload_imports_the_job_modules() -> None:
-    import sys
-
-    from cloudstudio.editor.preload import MODULES, preload
-    assert preload() == []
-    assert all(m in sys.modules for m in MODULES)
-    assert preload(("cloudstudio.no_such_module",)) == ["cloudstudio.no_such_module"]

@@ -67,8 +67,7 @@ def test_proxy_bake_matches_nerf_bake(scene: Path) -> None:
     # chunked rendering must not change the proxy: the same cloud as nerf.bake's quick cloud of
     # the views rendered the default way
     import numpy as np
-    from cloudstudio.editor.ui.training import bake_proxy
-    from cloudstudio.nerf.bake import quick_cloud_from_views, render_rgbd
+    from cloudstudio.nerf.bake import bake_proxy, quick_cloud_from_views, render_rgbd
     from cloudstudio.nerf.data import load_project_scene
     from cloudstudio.nerf.render_api import TrainedModel
     tm = TrainedModel.load(scene / "model", "cpu")       # written by the test above
@@ -80,3 +79,25 @@ def test_proxy_bake_matches_nerf_bake(scene: Path) -> None:
     assert len(ours) == len(ref) > 0
     np.testing.assert_allclose(ours.points, ref.points, atol=1e-5)
     np.testing.assert_array_equal(ours.colors, ref.colors)
+
+
+def test_a_training_process_that_dies_becomes_a_user_error(tmp_path: Path, monkeypatch) -> None:
+    import subprocess
+    import sys
+
+    from cloudstudio.editor.jobs import JobFailed
+    from cloudstudio.nerf import train_process
+    (tmp_path / "p").mkdir()
+
+    def start(project, config_json, log_path, *a, **k):  # a process that dies at once (a crash)
+        proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        return train_process.TrainProcess(proc, Path(log_path))
+    monkeypatch.setattr(train_process.TrainProcess, "start", staticmethod(start))
+    bridge, events = QueueBridge(), []
+    runner = JobRunner(bridge, events.append, min_interval_s=0.0)
+    runner.start("train", train_job(tmp_path / "p", TrainSettings(device="cpu"), bridge, lambda s: None,
+                                    lambda tm: None))
+    bridge.run_until(lambda: events and isinstance(events[-1], JobFailed | JobFinished | JobCancelled), 60)
+    assert isinstance(events[-1], JobFailed)
+    assert "exit code 3" in events[-1].error.what and "train-process.log" in events[-1].error.fix

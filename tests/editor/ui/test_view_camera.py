@@ -85,3 +85,18 @@ def test_orbit_keeps_distance_and_turns_about_up() -> None:
     out = vc.orbit(c2w, np.zeros(3), np.pi / 2, np.array([0.0, 0.0, 1.0]))
     np.testing.assert_allclose(out[:3, 3], [0.0, 2.0, 0.0], atol=1e-12)  # +x turned 90 deg to +y
     np.testing.assert_allclose(out[:3, :3] @ c2w[:3, :3].T, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+
+
+def test_a_float32_view_matrix_gives_a_pose_the_checks_accept() -> None:
+    # Open3D hands out float32 view matrices; a general inverse left ~3e-8 in the last row and
+    # the session's pose check rejected it (seen as an internal error while hosting)
+    from cloudstudio.editor.ui.viewpoints import check_pose
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        eye = rng.uniform(-5, 5, 3)
+        view = gl_look_at(eye, eye + rng.normal(size=3), np.array([0.0, 0.0, 1.0])).astype(np.float32)
+        view[3] = [1.1e-9, 1.7e-9, 3.3e-8, 0.99999998]  # the bottom row of one seen in the editor
+        c2w = vc.c2w_from_view_matrix(view)
+        np.testing.assert_array_equal(c2w[3], [0, 0, 0, 1])
+        check_pose(c2w)
+        np.testing.assert_allclose(c2w[:3, 3], eye, atol=1e-5)

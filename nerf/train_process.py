@@ -1,0 +1,334 @@
+"""Training in a process of its own, driven over pipes: the editor's trainer (and the shape of a
+remote one, DESIGN §11).
+
+Why a process: a training thread inside the editor shares the GUI's GIL. Each training step runs
+Python between its torch calls, and whenever the main loop wanted the GIL back it waited behind
+that thread and behind the threads its OpenMP teams kept busy. The editor bench measured 200 to
+480 ms main-loop stalls that way, even with the workers' priority lowered. In its own process,
+training competes only for the CPU, at a lower priority (``nice``), and a crash there cannot take
+the window down. (Lowering the priority of threads inside the editor instead made it worse in one
+way: the main thread then waited for the GIL behind a low-priority thread that got no CPU.)
+
+Protocol: one JSON object per line (``parse_event`` checks each line the parent reads).
+- child -> parent (its stdout; anything else the child prints goes to its stderr, the log file):
+  ``{"event": "started", "step": int, "resumed": bool, "preset": str, "fit": str}``
+  ``{"event": "progress", "step": int, "total": int, "samples": [[step, loss, psnr, eval_psnr|null], ...]}``
+  ``{"event": "snapshot", "path": str, "step": int}`` the model weights at that step, in a state
+  file (nerf.checkpoint.save_state_file; load it with render_api.TrainedModel.load_file)
+  ``{"event": "proxy", "path": str, "step": int, "points": int}`` the viewport's proxy cloud
+  baked from that snapshot (nerf.bake.bake_proxy) in an .npz (``points`` (N, 3) float32 capture
+  coordinates, ``colors`` (N, 3) uint8, ``step``; ``load_proxy`` reads it), every
+  ``--proxy-every`` seconds and at the end (so the editor shows the final one when it next opens
+  the project, without baking it again)
+  ``{"event": "done", "record": {reason, steps, train_seconds, eval_psnr, preset}}`` (always last
+  on success; the checkpoint is saved before it)
+  ``{"event": "error", "user": bool, "what": str, "fix": str, "detail": str}`` (last on failure)
+- parent -> child (its stdin): ``pause``, ``resume``, ``cancel`` (stop after this step, save,
+  report done with reason "cancelled"). End of input means the parent has gone: cancel.
+SIGINT and SIGTERM also cancel.
+
+Units: seconds, decibels. Thread affinity: ``TrainProcess`` methods from one thread of the
+parent (the editor's training job); the child runs ``child_main`` on its main thread plus one
+thread that reads commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+EVENTS = ("started", "progress", "snapshot", "proxy", "done", "error")
+COMMANDS = ("pause", "resume", "cancel")
+SNAPSHOT_NAME = "preview.pt"
+PROXY_NAME = "proxy.npz"
+
+
+class ProtocolError(ValueError):
+    """A line from the training process that is not a valid event."""
+
+
+def parse_event(line: str) -> dict[str, Any]:
+    """One protocol line -> its event dict (module docstring); raises ProtocolError."""
+    try:
+        ev = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise ProtocolError(f"not JSON: {line[:80]!r}") from exc
+    if not isinstance(ev, dict) or ev.get("event") not in EVENTS:
+        raise ProtocolError(f"not an event: {line[:80]!r}")
+    kind = ev["event"]
+    need = {"started": ("step",), "progress": ("step", "total", "samples"), "snapshot": ("path", "step"),
+            "proxy": ("path", "step", "points"), "done": ("record",), "error": ("what",)}[kind]
+    missing = [k for k in need if k not in ev]
+    if missing:
+        raise ProtocolError(f"{kind} event without {', '.join(missing)}")
+    if kind == "progress":
+        for s in ev["samples"]:
+            if not (isinstance(s, list) and len(s) == 4 and all(isinstance(v, int | float | None) for v in s)):
+                raise ProtocolError(f"bad sample {s!r}")
+    return ev
+
+
+def load_proxy(path: Path | str):
+    """(points (N, 3) float32, colors (N, 3) uint8, step int) of a proxy file (no pickles)."""
+    import numpy as np
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            points, colors = np.asarray(z["points"], np.float32), np.asarray(z["colors"], np.uint8)
+            step = int(z["step"])
+    except (OSError, KeyError, ValueError) as exc:
+        raise ProtocolError(f"proxy file {path} is unreadable: {exc}") from exc
+    if points.ndim != 2 or points.shape[1:] != (3,) or colors.shape != points.shape:
+        raise ProtocolError(f"proxy file {path} holds points {points.shape} and colours {colors.shape}")
+    return points, colors, step
+
+
+# ---------------------------------------------------------------------------------- parent side
+class TrainProcess:
+    """The parent's handle on one training process."""
+
+    def __init__(self, proc: subprocess.Popen, log_path: Path, config_file: Path | None = None) -> None:
+        self.proc = proc
+        self.log_path = log_path
+        self._config_file = config_file
+        self._lock = threading.Lock()
+
+    @classmethod
+    def start(cls, project: Path, config_json: str, log_path: Path, snapshot_every_s: float = 10.0,
+              metrics_every_s: float = 0.2, nice: int = 10, proxy_every_s: float = 30.0,
+              proxy_views: int = 12) -> TrainProcess:
+        """Start ``python -m cloudstudio.nerf.train_process`` on ``project`` with that TrainConfig
+        JSON (resuming PROJECT/model when it holds a checkpoint); its stderr goes to
+        ``log_path`` (appended). ``nice``: how far below the editor the process runs (the
+        window and the field render it waits for come first). ``proxy_every_s`` < 0: no proxies."""
+        import tempfile
+        log_path = Path(log_path)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile("w", suffix=".json", prefix="cloudstudio-train-", delete=False) as f:
+            f.write(config_json)
+        cmd = [sys.executable, "-m", "cloudstudio.nerf.train_process", str(project), "--config", f.name,
+               "--snapshot-every", str(snapshot_every_s), "--metrics-every", str(metrics_every_s),
+               "--nice", str(nice), "--proxy-every", str(proxy_every_s), "--proxy-views", str(proxy_views)]
+        with open(log_path, "ab") as log:
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
+                                    text=True, bufsize=1, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        return cls(proc, log_path, Path(f.name))
+
+    def send(self, command: str) -> bool:
+        """Write one command; False when the process is gone."""
+        if command not in COMMANDS:
+            raise ValueError(f"unknown command {command!r}")
+        with self._lock:
+            try:
+                self.proc.stdin.write(command + "\n")
+                self.proc.stdin.flush()
+                return True
+            except (BrokenPipeError, OSError, ValueError):
+                return False
+
+    def events(self) -> Iterator[dict[str, Any]]:
+        """Events until the process closes its output (blocking reads release the GIL)."""
+        for line in self.proc.stdout:
+            if line.strip():
+                yield parse_event(line)
+
+    def wait(self, timeout_s: float = 30.0) -> int:
+        """Wait for the exit (kill after ``timeout_s``); its exit code."""
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+        finally:
+            for stream in (self.proc.stdin, self.proc.stdout):
+                try:
+                    stream.close()
+                except (OSError, ValueError):  # BrokenPipe flushing a dead process's stdin
+                    pass
+            if self._config_file is not None:
+                self._config_file.unlink(missing_ok=True)
+
+    def log_tail(self, n_chars: int = 4000) -> str:
+        try:
+            return self.log_path.read_text(encoding="utf-8", errors="replace")[-n_chars:]
+        except OSError:
+            return ""
+
+
+# ---------------------------------------------------------------------------------- child side
+class _Emitter:
+    """Writes events to the protocol stream (a dup of the original stdout)."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+
+    def __call__(self, event: str, **fields) -> None:
+        self.stream.write(json.dumps({"event": event, **fields}, allow_nan=False) + "\n")
+        self.stream.flush()
+
+
+def _finite(x: float | None) -> float | None:
+    import math
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _write_snapshot(trainer, path: Path) -> Path:
+    from cloudstudio.nerf import checkpoint as ckpt
+    state = trainer.state_dict()
+    keep = ("config_json", "step", "num_images", "to_model", "scene_fit", "model")
+    return ckpt.save_state_file(path, {k: state[k] for k in keep})
+
+
+class _ProxyBaker:
+    """Bakes the viewport's proxy in the training process (between steps), at most every
+    ``every_s`` seconds, the first at the first snapshot; the cloud goes to PROJECT/model/proxy.npz."""
+
+    def __init__(self, project: Path, every_s: float, n_views: int, emit: _Emitter) -> None:
+        self.project, self.every_s, self.n_views, self.emit = project, every_s, n_views, emit
+        self.t_last: float | None = None
+        self.cameras = None
+
+    def maybe(self, trainer, final: bool = False) -> None:
+        """Bake if due (always when ``final``, unless proxies are off)."""
+        now = time.monotonic()
+        if self.every_s < 0 or (not final and self.t_last is not None and now - self.t_last < self.every_s):
+            return
+        import io
+
+        import numpy as np
+        from cloudstudio.io.atomic import atomic_write_bytes
+        from cloudstudio.nerf.bake import bake_proxy, proxy_cameras
+        from cloudstudio.nerf.data import load_project_scene
+        from cloudstudio.nerf.render_api import TrainedModel
+        if self.cameras is None:
+            scene = load_project_scene(self.project)
+            self.cameras = proxy_cameras(list(zip(scene.intrinsics, scene.c2w)), self.n_views)
+        cloud = bake_proxy(TrainedModel.from_trainer(trainer), self.cameras)
+        buf = io.BytesIO()
+        np.savez(buf, points=cloud.points, colors=cloud.colors, step=np.int64(trainer.step_count))
+        path = self.project / "model" / PROXY_NAME
+        atomic_write_bytes(path, buf.getvalue())
+        self.t_last = time.monotonic()
+        self.emit("proxy", path=str(path), step=trainer.step_count, points=len(cloud.points))
+
+
+def _read_commands(control, stream) -> None:
+    """The child's command thread: stdin lines -> TrainControl; EOF (parent gone) -> cancel."""
+    for line in stream:
+        cmd = line.strip()
+        if cmd == "pause":
+            control.pause()
+        elif cmd == "resume":
+            control.resume()
+        elif cmd == "cancel":
+            control.cancel()
+    control.cancel()
+
+
+def child_main(argv: list[str] | None = None) -> int:
+    """The training process (module docstring)."""
+    parser = argparse.ArgumentParser(prog="python -m cloudstudio.nerf.train_process")
+    parser.add_argument("project")
+    parser.add_argument("--config", required=True, help="TrainConfig JSON file")
+    parser.add_argument("--snapshot-every", type=float, default=10.0)
+    parser.add_argument("--metrics-every", type=float, default=0.2)
+    parser.add_argument("--nice", type=int, default=0, help="lower this process's priority by N first")
+    parser.add_argument("--proxy-every", type=float, default=-1.0, help="seconds between proxies (< 0: none)")
+    parser.add_argument("--proxy-views", type=int, default=12)
+    args = parser.parse_args(argv)
+    if args.nice > 0 and hasattr(os, "nice"):
+        os.nice(args.nice)  # before torch starts its threads: they inherit it
+    emit = _Emitter(os.fdopen(os.dup(1), "w", encoding="utf-8"))
+    os.dup2(2, 1)  # stray prints (Python or C) go to the log, never into the protocol
+    sys.stdout = sys.stderr
+    try:
+        return _train(Path(args.project), Path(args.config), args, emit)
+    except BaseException as exc:  # noqa: BLE001 - every failure must reach the parent
+        from cloudstudio.io.errors import UserError
+        from cloudstudio.nerf.trainer import TrainingDiverged
+        if isinstance(exc, UserError):
+            emit("error", user=True, what=exc.what, fix=exc.fix, detail="")
+        elif isinstance(exc, TrainingDiverged):
+            emit("error", user=True, what=f"Training failed: {exc}.",
+                 fix="The last good model is kept; train again with a fresh start.", detail="")
+        else:
+            emit("error", user=False, what=f"{type(exc).__name__}: {exc}", fix="",
+                 detail=traceback.format_exc())
+        return 1
+
+
+def _train(project: Path, config_file: Path, args, emit: _Emitter) -> int:
+    import contextlib
+    import signal
+
+    from cloudstudio.io.project import PROJECT_FILE, Project
+    from cloudstudio.nerf.cli_commands import build_trainer
+    from cloudstudio.nerf.trainer import CallbackPoint, TrainConfig, TrainControl
+
+    control = TrainControl()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: control.cancel())
+    threading.Thread(target=_read_commands, args=(control, sys.stdin), daemon=True, name="commands").start()
+    cfg = TrainConfig.from_json(config_file.read_text(encoding="utf-8"), str(config_file))
+    trainer = build_trainer(project, cfg, control)
+    resumed = trainer.resume()
+    emit("started", step=trainer.step_count, resumed=resumed, preset=cfg.preset,
+         fit=str(trainer.fit.reasons or "nerfacto defaults"))
+    snapshot_path = project / "model" / SNAPSHOT_NAME
+    buffer: list[list] = []
+    clock = {"metrics": time.monotonic(), "snapshot": time.monotonic()}
+
+    def flush(total: int) -> None:
+        if buffer:
+            emit("progress", step=buffer[-1][0], total=total, samples=list(buffer))
+            buffer.clear()
+        clock["metrics"] = time.monotonic()
+
+    proxy = _ProxyBaker(project, args.proxy_every, args.proxy_views, emit)
+
+    def snapshot(final: bool = False) -> None:
+        emit("snapshot", path=str(_write_snapshot(trainer, snapshot_path)), step=trainer.step_count)
+        clock["snapshot"] = time.monotonic()
+        proxy.maybe(trainer, final)
+
+    def on_progress(p) -> None:
+        buffer.append([p.step, _finite(p.loss), _finite(p.psnr), _finite(p.eval_psnr)])
+        now = time.monotonic()
+        if now - clock["metrics"] >= args.metrics_every:
+            flush(p.total_steps)
+        if now - clock["snapshot"] >= args.snapshot_every:
+            snapshot()
+
+    proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None
+    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
+    try:
+        with stage as record:
+            if proj is not None:
+                log = proj.logger()
+                log.info("train (editor process): resumed=%s at step %d, config %s", resumed,
+                         trainer.step_count, json.dumps(json.loads(cfg.to_json())))
+                trainer.add_callback(CallbackPoint.AFTER_EVAL, lambda t, step: log.info(
+                    "train: step %d, %.1f s, held-out PSNR %.3f dB", step, t.train_seconds, t.last_eval_psnr))
+            summary = trainer.run(on_progress)
+            record.update(reason=summary.reason.value, steps=summary.steps,
+                          train_seconds=round(summary.seconds, 1), eval_psnr=_finite(summary.eval_psnr),
+                          preset=cfg.preset, editor=True)
+    finally:
+        if proj is not None:
+            proj.close_log()
+    flush(cfg.total_steps)
+    snapshot(final=True)
+    emit("done", record={k: v for k, v in dict(record).items() if isinstance(v, str | int | float | bool | None)})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(child_main())
