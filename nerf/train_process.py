@@ -205,7 +205,7 @@ class _ProxyBaker:
 
         import numpy as np
         from cloudstudio.io.atomic import atomic_write_bytes
-        from cloudstudio.nerf.bake import bake_proxy, proxy_cameras
+        from cloudstudio.nerf.proxy import bake_proxy, proxy_cameras
         from cloudstudio.nerf.data import load_project_scene
         from cloudstudio.nerf.render_api import TrainedModel
         if self.cameras is None:

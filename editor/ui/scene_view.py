@@ -62,6 +62,12 @@ def _material(point_size: float = 3.0, line: bool = False) -> rendering.Material
     return m
 
 
+# rungs this coarse (1/8, 1/4) render with nerf's "preview" sampling (fewer samples per ray): they
+# are on screen for a fraction of a second before the next rung replaces them, and the first one
+# is what the rest -> first image time (target 150 ms) waits for
+PREVIEW_DIVISOR = 4
+
+
 class SceneView:
     """The SceneWidget and its render loop (see module docstring)."""
 
@@ -199,7 +205,8 @@ class SceneView:
         def render(cancel):
             from cloudstudio.nerf.render_api import render_view
             t0 = time.perf_counter()
-            view = render_view(tm, intr, c2w, chunk=VIEW_CHUNK_RAYS, cancel=cancel)
+            view = render_view(tm, intr, c2w, chunk=VIEW_CHUNK_RAYS, cancel=cancel,
+                               quality="preview" if req.divisor >= PREVIEW_DIVISOR else "full")
             return None if view is None else (view, intr, time.perf_counter() - t0)
 
         self.worker.submit(render, lambda r: self._apply(rl.RenderDone(req.generation, req.level, r)),

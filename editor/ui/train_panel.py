@@ -161,7 +161,7 @@ class TrainPanel:
             return
         if self._saved_proxy(tm):
             return
-        from cloudstudio.nerf.bake import bake_proxy, proxy_cameras
+        from cloudstudio.nerf.proxy import bake_proxy, proxy_cameras
         cams = list(self.app.view.cameras)
         cams = proxy_cameras(cams, self.proxy_views)
         if not cams:

@@ -22,11 +22,9 @@ from cloudstudio.nerf.bake import (
     cloud_from_views,
     distance_to_z,
     mesh_from_views,
-    quick_cloud_from_views,
     valid_pixels,
-    voxel_average,
-    voxel_average_reference,
 )
+from cloudstudio.nerf.proxy import quick_cloud_from_views, voxel_average, voxel_average_reference
 
 ROOM_LO, ROOM_HI = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0])  # a 2 m cube room
 

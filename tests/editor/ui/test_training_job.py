@@ -67,7 +67,8 @@ def test_proxy_bake_matches_nerf_bake(scene: Path) -> None:
     # chunked rendering must not change the proxy: the same cloud as nerf.bake's quick cloud of
     # the views rendered the default way
     import numpy as np
-    from cloudstudio.nerf.bake import bake_proxy, quick_cloud_from_views, render_rgbd
+    from cloudstudio.nerf.bake import render_rgbd
+    from cloudstudio.nerf.proxy import bake_proxy, quick_cloud_from_views
     from cloudstudio.nerf.data import load_project_scene
     from cloudstudio.nerf.render_api import TrainedModel
     tm = TrainedModel.load(scene / "model", "cpu")       # written by the test above
