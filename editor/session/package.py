@@ -48,7 +48,7 @@ _FORBIDDEN = set('\\:*?"<>|')
 # The project files a viewer needs to look at a scene (DESIGN.md section 3); never frames/,
 # logs/ or anything the whitelist does not name.
 SCENE_WHITELIST: tuple[str, ...] = (
-    "project.json", "sfm/scene.json", "sfm/points.ply", "model/*.json", "model/*.pt",
+    "project.json", "sfm/scene.json", "sfm/points.ply", "model/*.json", "model/checkpoint.pt", "model/proxy.npz",
     "labels/*.json", "labels/*.npz", "exports/proxy.ply")
 
 

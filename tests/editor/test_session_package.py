@@ -101,6 +101,15 @@ def test_default_whitelist_excludes_frames_and_logs():
     assert not any(p.startswith(("frames", "logs")) for p in SCENE_WHITELIST)
 
 
+def test_default_whitelist_shares_the_model_and_its_proxy_but_not_the_training_snapshot(tmp_path):
+    src = tmp_path / "p"
+    for name in ("project.json", "model/checkpoint.pt", "model/proxy.npz", "model/preview.pt", "model/config.json"):
+        (src / name).parent.mkdir(parents=True, exist_ok=True)
+        (src / name).write_bytes(b"x")
+    names = zipfile.ZipFile(io.BytesIO(pack_scene(src, allow=SCENE_WHITELIST))).namelist()
+    assert sorted(names) == ["model/checkpoint.pt", "model/config.json", "model/proxy.npz", "project.json"]
+
+
 @pytest.mark.parametrize("request_name", [
     "../../etc/passwd", "/etc/passwd", "model/../../outside.txt", "secrets.txt",
     "frames/00000.png", "C:\\Windows\\win.ini", "model\\config.json", ""])
