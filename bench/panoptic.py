@@ -26,6 +26,7 @@ depth_source, stages, per_class, sweep (+ nerf: train, pq_scene_gt_test_depth, r
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import sys
@@ -61,7 +62,7 @@ def evaluate(scene_dir: Path, voxel: float | None = None, max_views: int | None 
     src = SyntheticDepthSource(scene_dir, "train", max_views=max_views)
     config = config or SegmentConfig()
     if voxel is not None:
-        config = SegmentConfig(FusionConfig(voxel=voxel), config.stuff, config.things, config.split)
+        config = dataclasses.replace(config, fusion=FusionConfig(voxel=voxel))
     t0 = time.perf_counter()
     scene, stages = segment(src, src.c2w[src.indices], config)
     test = SyntheticDepthSource(scene_dir, "test")

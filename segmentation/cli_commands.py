@@ -82,6 +82,7 @@ def _source(args: argparse.Namespace, project: Path):
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
+    import dataclasses
     import sys
     import time
 
@@ -97,7 +98,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     src = _source(args, project)
     base = SegmentConfig() if args.gt_depth else rendered_depth_config()
-    cfg = SegmentConfig(FusionConfig(voxel=args.voxel), base.stuff, base.things, Split2DConfig(enabled=not args.no_split))
+    cfg = dataclasses.replace(base, fusion=FusionConfig(voxel=args.voxel), split=Split2DConfig(enabled=not args.no_split))
     print("Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
     scene, times = segment(src, src.c2w[src.indices], cfg)
     out = scene.save(project)

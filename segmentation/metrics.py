@@ -104,3 +104,39 @@ def semantic_iou(pred: np.ndarray, gt: np.ndarray, void: int = 0) -> dict[int, f
         g, p = gt[valid] == c, pred[valid] == c
         out[int(c)] = float((g & p).sum() / (g | p).sum())
     return out
+
+
+def match_report(pred_sem, pred_inst, gt_sem, gt_inst, stuff: tuple[int, ...] = STUFF, void: int = 0,
+                 top: int = 2) -> list[dict]:
+    """Why PQ drops, segment by segment (lists of (H,W) arrays, as ``panoptic_quality``).
+
+    One dict per ground-truth segment: {"gt": (class, instance), "area": pixels, "best":
+    [(pred (class, instance), share of the GT's pixels, IoU)] largest overlaps first, up to
+    ``top``}: a GT whose best IoU is <= 0.5 is missed (FN); two GTs whose best is the same
+    prediction were merged; a GT covered by several predictions was split. Then one dict per
+    predicted thing that matches nothing: {"pred": (class, instance), "area", "gt": the GT it
+    overlaps most or None} (a false positive unless it lies mostly on void)."""
+    cat = lambda xs: np.concatenate([np.asarray(x).reshape(-1) for x in xs])
+    ps, pi, gs, gi = cat(pred_sem), cat(pred_inst), cat(gt_sem), cat(gt_inst)
+    valid = gs != void
+    p_id, g_id = _segment_ids(ps, pi, stuff), _segment_ids(gs, gi, stuff)
+    key = lambda sid: (int(sid >> 32), int(sid & 0xFFFFFFFF))
+    out, matched = [], set()
+    for g in np.unique(g_id[valid]):
+        gm = g_id == g
+        cand, cnt = np.unique(p_id[gm & (ps != void)], return_counts=True)
+        best = []
+        for k in np.argsort(-cnt)[:top]:
+            pm = (p_id == cand[k]) & valid
+            iou = cnt[k] / float((gm | pm).sum())
+            best.append((key(cand[k]), float(cnt[k] / gm.sum()), float(iou)))
+            if iou > 0.5 and key(cand[k])[0] == key(g)[0]:
+                matched.add(int(cand[k]))
+        out.append({"gt": key(g), "area": int(gm.sum()), "best": best})
+    for p in np.unique(p_id[(ps != void) & ~np.isin(ps, stuff)]):
+        if int(p) in matched:
+            continue
+        pm = p_id == p
+        cand, cnt = np.unique(g_id[pm & valid], return_counts=True)
+        out.append({"pred": key(p), "area": int(pm.sum()), "gt": key(cand[np.argmax(cnt)]) if len(cnt) else None})
+    return out

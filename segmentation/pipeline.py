@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cloudstudio.segmentation.cleanup import CleanupConfig, absorb_ghosts
 from cloudstudio.segmentation.fusion import DepthSource, FusionConfig, View, fuse
 from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import CLASS_NAMES, PanopticScene, Segment, colour_for
@@ -33,6 +34,7 @@ class SegmentConfig:
     stuff: StuffConfig = field(default_factory=StuffConfig)
     things: ThingsConfig = field(default_factory=ThingsConfig)
     split: Split2DConfig = field(default_factory=Split2DConfig)
+    cleanup: CleanupConfig = field(default_factory=CleanupConfig)
 
 
 def rendered_depth_config() -> SegmentConfig:
@@ -40,9 +42,11 @@ def rendered_depth_config() -> SegmentConfig:
     14-minute cpu-fast field): its floor has a ghost layer up to ~20 cm too deep and floaters, so
     what lies within 25 cm behind a boundary is that boundary, up to 5 % of the points may lie
     farther behind it, stuff takes points within 2 voxels, and a thing needs 120 voxels
-    (floaters are smaller)."""
+    (floaters are smaller) unless it stands on a support (a cup on a table: 30 voxels). Things
+    lying (>= 85 %) within 20 cm of the floor or a wall in the surface's own colour are floaters
+    and join the stuff (segmentation.cleanup; measured on five rooms with 5-minute fields)."""
     return SegmentConfig(stuff=StuffConfig(behind_fraction=0.05, assign_voxels=2.0, ghost_m=0.25),
-                         things=ThingsConfig(min_voxels=120))
+                         things=ThingsConfig(min_voxels=120, min_piece_voxels=30), cleanup=CleanupConfig(enabled=True))
 
 
 class _Views:
@@ -74,6 +78,12 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None =
     things = segment_things(cloud.points[rest], cloud.normals[rest], st.up, floor_h, cloud.voxel, config.things)
     t["things"] = time.perf_counter()
     things = _split_things(things, cloud, rest, st.up, floor_h, views, config)
+    ghost = absorb_ghosts([rest[th.indices] for th in things], cloud.points, cloud.colors, st.planes,
+                          st.plane_index, config.cleanup)
+    for th, k in zip(things, ghost):
+        if k is not None:  # stuff seen wrong (a floater at the floor): its points join the planes
+            st.plane_index[rest[th.indices]] = k
+    things = [th for th, k in zip(things, ghost) if k is None]
     t["split2d"] = time.perf_counter()
     seg = np.zeros(len(cloud), np.int32)
     segments = []

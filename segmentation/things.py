@@ -14,7 +14,7 @@ Steps (each rule says why):
    are low (< ``max_object_h``) and stand inside its footprint become their own instances (a cup
    on a table touches the table in 3D; a chair's back rises too high, a sofa's arms lie on the
    footprint's edge);
-4. tiny components are dropped;
+4. tiny components are dropped (what stands on a support may be smaller: ``min_piece_voxels``);
 5. class by rules measured on the synthetic furniture (io.synthetic_layouts): standing on
    something -> object; tall and thin -> lamp; tall -> shelf; a top face covering most of the
    footprint's cells -> table; long -> sofa; knee-to-chest high -> chair; else object.
@@ -34,6 +34,10 @@ class ThingsConfig:
     """Sizes in world units (metres) unless *_voxels."""
 
     min_voxels: int = 30
+    min_piece_voxels: int | None = None  # for what stands on a support (rule 3); None: min_voxels.
+                                 # Rendered depth needs min_voxels 120 against floaters, but a cup
+                                 # on a table is ~60-90 voxels and is no floater: it stands inside
+                                 # a table's footprint
     min_crumb_points: int = 8    # smaller components are dropped before any rule looks at them
     max_components: int = 400    # and beyond the largest this many (a room has tens of parts)
     min_support_m2: float = 0.2
@@ -93,12 +97,14 @@ def segment_things(points: np.ndarray, normals: np.ndarray, up: np.ndarray, floo
     groups = sorted(groups, key=len, reverse=True)[:cfg.max_components]
     groups = _merge_legs(groups, local, voxel, cfg)
     facing_up = normals @ R[2] > cfg.up_normal
-    out: list[np.ndarray] = []
+    out: list[tuple[np.ndarray, int]] = []
+    piece_min = cfg.min_voxels if cfg.min_piece_voxels is None else cfg.min_piece_voxels
     for g in groups:
-        out += _split_on_supports(g, local, facing_up, voxel, cfg)
+        parts = _split_on_supports(g, local, facing_up, voxel, cfg)
+        out += [(parts[0], cfg.min_voxels)] + [(q, piece_min) for q in parts[1:]]
     things = []
-    for g in out:
-        if len(np.unique(cells[g], axis=0)) < cfg.min_voxels:
+    for g, min_vox in out:
+        if len(np.unique(cells[g], axis=0)) < min_vox:
             continue
         z = local[g, 2]
         things.append(Thing(g, classify(local[g], facing_up[g], voxel), float(z.min()), float(z.max())))

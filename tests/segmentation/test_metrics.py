@@ -64,3 +64,24 @@ def test_stuff_instances_are_one_segment_per_class() -> None:
 def test_size_mismatch_raises() -> None:
     with pytest.raises(ValueError):
         panoptic_quality([np.zeros((2, 2))], [np.zeros((2, 2))], [np.zeros((2, 3))], [np.zeros((2, 3))])
+
+
+def test_match_report_names_merged_missed_and_false_positive_segments() -> None:
+    from cloudstudio.segmentation.metrics import match_report
+
+    # GT: floor (1) everywhere, objects 9/1 and 9/2 side by side; prediction merges the two
+    # objects into 9/5 and adds a false positive 9/6 on the floor
+    gs = np.ones((4, 8), np.uint8)
+    gi = np.zeros((4, 8), np.uint16)
+    gs[:2, :2], gi[:2, :2] = 9, 1
+    gs[:2, 2:4], gi[:2, 2:4] = 9, 2
+    ps, pi = np.ones_like(gs), np.zeros_like(gi)
+    ps[:2, :4], pi[:2, :4] = 9, 5
+    ps[3, 6:], pi[3, 6:] = 9, 6
+    rep = match_report([ps], [pi], [gs], [gi])
+    by_gt = {r["gt"]: r for r in rep if "best" in r}
+    assert by_gt[(9, 1)]["best"][0][0] == (9, 5) and by_gt[(9, 2)]["best"][0][0] == (9, 5)  # merged
+    assert by_gt[(9, 1)]["best"][0][2] == 0.5  # IoU 4/8: not a match
+    assert by_gt[(1, 0)]["best"][0][0] == (1, 0)
+    fps = {r["pred"]: r for r in rep if "pred" in r}
+    assert set(fps) == {(9, 5), (9, 6)} and fps[(9, 6)]["gt"] == (1, 0) and fps[(9, 6)]["area"] == 2

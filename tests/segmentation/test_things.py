@@ -1,0 +1,52 @@
+"""Things rules on constructed point sets: a cup standing on a table top survives the floater
+threshold (``min_piece_voxels``) that drops a free-floating speck of the same size."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cloudstudio.segmentation.things import OBJECT, TABLE, ThingsConfig, segment_things
+
+VOX = 0.02
+
+
+def _grid(x0, x1, y0, y1, z):
+    g = lambda a, b: np.arange(a, b + 1e-9, VOX / 2)
+    xx, yy = np.meshgrid(g(x0, x1), g(y0, y1))
+    return np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, z)], 1)
+
+
+def _cylinder(cx, cy, r, z0, h):
+    a, z = np.meshgrid(np.linspace(0, 2 * np.pi, 64, endpoint=False), np.arange(z0, z0 + h, VOX / 2))
+    side = np.stack([cx + r * np.cos(a.ravel()), cy + r * np.sin(a.ravel()), z.ravel()], 1)
+    top = _grid(cx - r * 0.7, cx + r * 0.7, cy - r * 0.7, cy + r * 0.7, z0 + h)
+    return side, top
+
+
+def _room():
+    """A 1.0 x 0.8 m table top at 0.75 m on four legs, a cup (r 3.5 cm, 8 cm: ~70 voxels) on its centre, and a
+    speck as big as the cup floating at 1.5 m far from everything. -> (points, normals, cup rows)."""
+    top = _grid(-0.5, 0.5, -0.4, 0.4, 0.75)
+    leg_pts = np.concatenate([np.stack([np.full(800, x), np.full(800, y), np.linspace(0.0, 0.74, 800)], 1)
+                              for x in (-0.45, 0.45) for y in (-0.35, 0.35)])
+    side, ctop = _cylinder(0.0, 0.0, 0.035, 0.75, 0.08)
+    speck_side, speck_top = _cylinder(2.0, 2.0, 0.035, 1.5, 0.08)
+    pts = np.concatenate([top, leg_pts, side, ctop, speck_side, speck_top])
+    up = np.tile([0.0, 0, 1], (len(pts), 1))
+    normals = up.copy()
+    k = len(top) + len(leg_pts)
+    normals[k:k + len(side)] = [1.0, 0, 0]  # sides face sideways (only "up" matters to the rules)
+    k2 = k + len(side) + len(ctop)
+    normals[k2:k2 + len(speck_side)] = [1.0, 0, 0]
+    return pts, normals, np.arange(k, k + len(side) + len(ctop))
+
+
+def test_cup_on_a_table_survives_the_floater_threshold_a_speck_does_not() -> None:
+    pts, normals, cup = _room()
+    up = np.array([0.0, 0, 1])
+    strict = segment_things(pts, normals, up, 0.0, VOX, ThingsConfig(min_voxels=120))
+    assert [t.cls for t in strict] == [TABLE]  # cup and speck both dropped (< 120 voxels)
+    kept = segment_things(pts, normals, up, 0.0, VOX, ThingsConfig(min_voxels=120, min_piece_voxels=30))
+    assert sorted(t.cls for t in kept) == sorted([TABLE, OBJECT])  # the cup is back, the speck is not
+    obj = next(t for t in kept if t.cls == OBJECT)
+    assert np.isin(obj.indices, cup).mean() > 0.8 and np.isin(cup, obj.indices).mean() > 0.8
