@@ -44,9 +44,12 @@ def rendered_depth_config() -> SegmentConfig:
     farther behind it, stuff takes points within 2 voxels, and a thing needs 120 voxels
     (floaters are smaller) unless it stands on a support (a cup on a table: 30 voxels). Things
     lying (>= 85 %) within 20 cm of the floor or a wall in the surface's own colour are floaters
-    and join the stuff (segmentation.cleanup; measured on five rooms with 5-minute fields)."""
+    and join the stuff (segmentation.cleanup; measured on five rooms with 5-minute fields). A
+    2D-boundary part may be 2 % of its cluster (a side table beside a sofa: its rendered top and
+    sides are only ~5 % of the sofa's surface)."""
     return SegmentConfig(stuff=StuffConfig(behind_fraction=0.05, assign_voxels=2.0, ghost_m=0.25),
-                         things=ThingsConfig(min_voxels=120, min_piece_voxels=30), cleanup=CleanupConfig(enabled=True))
+                         things=ThingsConfig(min_voxels=120, min_piece_voxels=30), cleanup=CleanupConfig(enabled=True),
+                         split=Split2DConfig(min_part_fraction=0.02))
 
 
 class _Views:

@@ -16,7 +16,7 @@ Steps (each rule says why):
    footprint's edge);
 4. tiny components are dropped (what stands on a support may be smaller: ``min_piece_voxels``);
 5. class by rules measured on the synthetic furniture (io.synthetic_layouts): standing on
-   something -> object; tall and thin -> lamp; tall -> shelf; a top face covering most of the
+   something (and under ``MAX_OBJECT_M`` long) -> object; tall and thin -> lamp; tall -> shelf; a top face covering most of the
    footprint's cells -> table; long -> sofa; knee-to-chest high -> chair; else object.
 """
 
@@ -27,6 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 
 TABLE, CHAIR, SOFA, SHELF, LAMP, OBJECT = 4, 5, 6, 7, 8, 9
+# what is lifted off the floor but longer than this is furniture whose legs were not seen (a
+# side table parted from the sofa it touches keeps its top, its thin legs went to the sofa);
+# the objects standing on tables in io.synthetic_layouts are at most 0.25 m long
+MAX_OBJECT_M = 0.45
 
 
 @dataclass(frozen=True)
@@ -220,7 +224,7 @@ def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:
     proj = xy @ vec
     ext = np.percentile(proj, 99, axis=0) - np.percentile(proj, 1, axis=0)
     short, long = float(min(ext)), float(max(ext))
-    if bottom > 0.3:
+    if bottom > 0.3 and long < MAX_OBJECT_M:
         return OBJECT
     if top > 1.3:
         return LAMP if long < 0.6 else SHELF

@@ -50,3 +50,21 @@ def test_cup_on_a_table_survives_the_floater_threshold_a_speck_does_not() -> Non
     assert sorted(t.cls for t in kept) == sorted([TABLE, OBJECT])  # the cup is back, the speck is not
     obj = next(t for t in kept if t.cls == OBJECT)
     assert np.isin(obj.indices, cup).mean() > 0.8 and np.isin(cup, obj.indices).mean() > 0.8
+
+
+def test_lifted_furniture_without_legs_is_no_object_a_box_on_a_table_is() -> None:
+    from cloudstudio.segmentation.things import classify
+
+    def box(x, y, z0, z1):  # faces of an axis-aligned box: top (facing up) and four sides
+        top = _grid(-x / 2, x / 2, -y / 2, y / 2, z1)
+        zs = np.arange(z0, z1, VOX / 2)
+        sides = [np.stack([np.full(len(zs), sx * x / 2), np.full(len(zs), sy * y / 2), zs], 1)
+                 for sx in np.linspace(-1, 1, 20) for sy in (-1, 1)]
+        pts = np.concatenate([top] + sides)
+        return pts, np.arange(len(pts)) < len(top)
+
+    # a side table's top and apron (0.6 x 0.5 m at 0.31-0.55 m) whose legs went to a neighbour
+    pts, up = box(0.6, 0.5, 0.31, 0.55)
+    assert classify(pts, up, VOX) == TABLE
+    pts, up = box(0.2, 0.15, 0.75, 0.87)  # a box standing on a table
+    assert classify(pts, up, VOX) == OBJECT
