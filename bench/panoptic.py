@@ -153,15 +153,16 @@ def _nerf_test_views(scene_dir: Path, views: _TimedNerfViews):
     return rendered, gts, gt_depth
 
 
-def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bool = True, log=print) -> dict:
+def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bool = True, log=print,
+             scale: float = NERF_SCALE) -> dict:
     from cloudstudio.io.synthetic import write_scene
 
     scene_dir = work / name
     if not (scene_dir / "gt.json").is_file():
         write_scene(scene_dir, name, width=size[0], height=size[1], overwrite=True)
     train = train_room(scene_dir, minutes, log=log)
-    by_scale = {s: _TimedNerfViews(scene_dir, s) for s in {NERF_SCALE} | ({r[0] for r in NERF_SWEEP} if sweep else set())}
-    main_views = by_scale[NERF_SCALE]
+    by_scale = {s: _TimedNerfViews(scene_dir, s) for s in {scale} | ({r[0] for r in NERF_SWEEP} if sweep else set())}
+    main_views = by_scale[scale]
     t = time.perf_counter()
     tests = _nerf_test_views(scene_dir, main_views)
     log(f"rendered {len(tests[0])} test views in {time.perf_counter() - t:.1f} s")
@@ -169,10 +170,10 @@ def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bo
            **evaluate_nerf(scene_dir, main_views, NERF_VIEWS, *tests)}
     if sweep:
         rows = []
-        for scale, n in NERF_SWEEP:
-            v = by_scale[scale]
-            r = evaluate_nerf(scene_dir, v, n, *(tests if scale == NERF_SCALE else _nerf_test_views(scene_dir, v)))
-            rows.append({"render_scale": scale, "views_used": r["views_used"], "voxel": r["voxel"],
+        for s, n in NERF_SWEEP:
+            v = by_scale[s]
+            r = evaluate_nerf(scene_dir, v, n, *(tests if s == scale else _nerf_test_views(scene_dir, v)))
+            rows.append({"render_scale": s, "views_used": r["views_used"], "voxel": r["voxel"],
                          "pq_scene": r["pq_scene"], "pq_scene_gt_test_depth": r["pq_scene_gt_test_depth"],
                          "miou_stuff": r["miou_stuff"], "seconds": r["seconds"]})
         rec["sweep"] = rows
@@ -228,7 +229,8 @@ def main(args) -> int:
 
             torch.set_num_threads(min(2, torch.get_num_threads()))  # a shared 2-core machine
             rec = run_nerf(args.scene, work, args.minutes, sweep=not getattr(args, "no_sweep", False),
-                           log=lambda m: print(m, file=sys.stderr, flush=True))
+                           log=lambda m: print(m, file=sys.stderr, flush=True),
+                           scale=getattr(args, "scale", None) or NERF_SCALE)
         else:
             rec = run(args.scene, work, sweep=not getattr(args, "no_sweep", False))
     finally:

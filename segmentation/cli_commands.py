@@ -46,6 +46,8 @@ def add_bench_parser(bsub) -> None:
                    help="gt: fuse ground-truth depth; nerf: train the room, then fuse rendered depth")
     b.add_argument("--minutes", type=float, default=3.0,
                    help="--source nerf: training budget in minutes (cpu-fast; a model in --work is resumed)")
+    b.add_argument("--scale", type=float, default=None,
+                   help="--source nerf: render at this fraction of the capture size (default: the bench's)")
     b.add_argument("--no-sweep", action="store_true", help="skip the speed-vs-error table")
     b.set_defaults(func=cmd_bench_panoptic)
 

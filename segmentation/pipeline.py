@@ -25,7 +25,7 @@ from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import CLASS_NAMES, PanopticScene, Segment, colour_for
 from cloudstudio.segmentation.split2d import Split2DConfig, split_by_2d_boundaries
 from cloudstudio.segmentation.stuff import FLOOR, StuffConfig, classify_stuff
-from cloudstudio.segmentation.things import Thing, ThingsConfig, _frame, classify, segment_things
+from cloudstudio.segmentation.things import Thing, ThingsConfig, _frame, classify, reattach_legs, segment_things
 
 
 @dataclass(frozen=True)
@@ -119,6 +119,10 @@ def _split_things(things: list[Thing], cloud, rest: np.ndarray, up: np.ndarray, 
     local = cloud.points[rest] @ R.T
     local[:, 2] -= floor_h
     facing_up = cloud.normals[rest] @ R[2] > config.things.up_normal
+    owner = np.full(len(rest), -1)
+    for k, th in enumerate(things):
+        owner[th.indices] = k
+    parts = reattach_legs(parts, [int(owner[g[0]]) for g in parts], local, cloud.voxel)
     out = []
     for g in parts:
         z = local[g, 2]

@@ -240,3 +240,38 @@ def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:
     if long >= 1.3:
         return SOFA
     return CHAIR
+
+
+def reattach_legs(parts: list[np.ndarray], cluster: list[int], local: np.ndarray, voxel: float,
+                  lifted_m: float = 0.2) -> list[np.ndarray]:
+    """Parts of one cluster after a 2D-boundary split (index arrays into ``local`` (N,3), the
+    floor frame, metres): a part lifted off the floor (1st-percentile height > ``lifted_m``) and
+    longer than MAX_OBJECT_M is furniture whose legs went to a neighbour (a side table against a
+    sofa: its thin legs carry too few pixels to vote); the neighbour's points under its filled,
+    one-cell-eroded footprint and below its bottom are its legs and move to it. Only parts of the
+    same ``cluster`` (one id per part) give legs; a part that would be emptied gives none."""
+    from scipy import ndimage
+
+    parts = [np.asarray(g) for g in parts]
+    for a, g in enumerate(parts):
+        if len(g) == 0:
+            continue
+        bottom = float(np.percentile(local[g, 2], 1))
+        xy = local[g, :2] - local[g, :2].mean(0)
+        if bottom <= lifted_m or np.ptp(xy, axis=0).max() < MAX_OBJECT_M:
+            continue
+        cells = np.floor(local[g, :2] / voxel).astype(int)
+        lo = cells.min(0) - 3
+        shape = tuple(cells.max(0) - lo + 4)
+        foot = ndimage.binary_erosion(_footprint(cells, lo, shape), np.ones((3, 3), bool))
+        for b, h in enumerate(parts):
+            if b == a or cluster[b] != cluster[a] or len(h) == 0:
+                continue
+            c = np.floor(local[h, :2] / voxel).astype(int) - lo
+            inside = np.all((c >= 0) & (c < shape), axis=1)
+            take = inside & (local[h, 2] < bottom)
+            take[inside] &= foot[tuple(c[inside].T)]
+            if take.any() and not take.all():
+                parts[a] = np.concatenate([parts[a], h[take]])
+                parts[b] = h[~take]
+    return [g for g in parts if len(g)]

@@ -68,3 +68,25 @@ def test_lifted_furniture_without_legs_is_no_object_a_box_on_a_table_is() -> Non
     assert classify(pts, up, VOX) == TABLE
     pts, up = box(0.2, 0.15, 0.75, 0.87)  # a box standing on a table
     assert classify(pts, up, VOX) == OBJECT
+
+
+def test_legs_left_on_the_neighbour_rejoin_a_lifted_table_top() -> None:
+    from cloudstudio.segmentation.things import reattach_legs
+
+    top = _grid(0.0, 0.5, 0.0, 0.5, 0.55)                       # side table top, 0.5 x 0.5 m
+    legs = np.concatenate([np.stack([np.full(200, x), np.full(200, y), np.linspace(0.0, 0.53, 200)], 1)
+                           for x in (0.03, 0.47) for y in (0.03, 0.47)])
+    sofa = _grid(-1.0, -0.01, 0.0, 0.5, 0.8)                     # the neighbour beside it
+    pts = np.concatenate([top, legs, sofa])
+    t = np.arange(len(top))
+    l = np.arange(len(top), len(top) + len(legs))
+    s = np.arange(len(top) + len(legs), len(pts))
+    parts = reattach_legs([t, np.concatenate([l, s])], [0, 0], pts, VOX)
+    assert len(parts) == 2
+    assert set(parts[0]) == set(t) | set(l) and set(parts[1]) == set(s)
+    # another cluster's points under the top stay where they are; so does everything under a
+    # part that stands on the floor (a table with its legs)
+    assert [len(p) for p in reattach_legs([t, np.concatenate([l, s])], [0, 1], pts, VOX)] == [len(t), len(l) + len(s)]
+    grounded = np.concatenate([t, l[:200]])
+    out = reattach_legs([grounded, np.concatenate([l[200:], s])], [0, 0], pts, VOX)
+    assert len(out[0]) == len(grounded)
