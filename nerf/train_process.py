@@ -37,14 +37,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
-import threading
 import time
-import traceback
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+from cloudstudio.io.child_process import ChildProcess, Emitter, error_fields, protocol_stream, start_command_reader
 
 EVENTS = ("started", "progress", "snapshot", "proxy", "done", "error")
 COMMANDS = ("pause", "resume", "cancel")
@@ -92,14 +91,8 @@ def load_proxy(path: Path | str):
 
 
 # ---------------------------------------------------------------------------------- parent side
-class TrainProcess:
-    """The parent's handle on one training process."""
-
-    def __init__(self, proc: subprocess.Popen, log_path: Path, config_file: Path | None = None) -> None:
-        self.proc = proc
-        self.log_path = log_path
-        self._config_file = config_file
-        self._lock = threading.Lock()
+class TrainProcess(ChildProcess):
+    """The parent's handle on one training process (io.child_process.ChildProcess)."""
 
     @classmethod
     def start(cls, project: Path, config_json: str, log_path: Path, snapshot_every_s: float = 10.0,
@@ -110,71 +103,26 @@ class TrainProcess:
         ``log_path`` (appended). ``nice``: how far below the editor the process runs (the
         window and the field render it waits for come first). ``proxy_every_s`` < 0: no proxies."""
         import tempfile
-        log_path = Path(log_path)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile("w", suffix=".json", prefix="cloudstudio-train-", delete=False) as f:
             f.write(config_json)
-        cmd = [sys.executable, "-m", "cloudstudio.nerf.train_process", str(project), "--config", f.name,
-               "--snapshot-every", str(snapshot_every_s), "--metrics-every", str(metrics_every_s),
-               "--nice", str(nice), "--proxy-every", str(proxy_every_s), "--proxy-views", str(proxy_views)]
-        with open(log_path, "ab") as log:
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
-                                    text=True, bufsize=1, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        return cls(proc, log_path, Path(f.name))
+        args = [str(project), "--config", f.name, "--snapshot-every", str(snapshot_every_s),
+                "--metrics-every", str(metrics_every_s), "--nice", str(nice),
+                "--proxy-every", str(proxy_every_s), "--proxy-views", str(proxy_views)]
+        return super().start("cloudstudio.nerf.train_process", args, log_path, cleanup=[Path(f.name)])
 
     def send(self, command: str) -> bool:
-        """Write one command; False when the process is gone."""
+        """Write one command (COMMANDS); False when the process is gone."""
         if command not in COMMANDS:
             raise ValueError(f"unknown command {command!r}")
-        with self._lock:
-            try:
-                self.proc.stdin.write(command + "\n")
-                self.proc.stdin.flush()
-                return True
-            except (BrokenPipeError, OSError, ValueError):
-                return False
+        return super().send(command)
 
     def events(self) -> Iterator[dict[str, Any]]:
-        """Events until the process closes its output (blocking reads release the GIL)."""
-        for line in self.proc.stdout:
-            if line.strip():
-                yield parse_event(line)
-
-    def wait(self, timeout_s: float = 30.0) -> int:
-        """Wait for the exit (kill after ``timeout_s``); its exit code."""
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait()
-        finally:
-            for stream in (self.proc.stdin, self.proc.stdout):
-                try:
-                    stream.close()
-                except (OSError, ValueError):  # BrokenPipe flushing a dead process's stdin
-                    pass
-            if self._config_file is not None:
-                self._config_file.unlink(missing_ok=True)
-
-    def log_tail(self, n_chars: int = 4000) -> str:
-        try:
-            return self.log_path.read_text(encoding="utf-8", errors="replace")[-n_chars:]
-        except OSError:
-            return ""
+        """Parsed events until the process closes its output."""
+        for line in self.lines():
+            yield parse_event(line)
 
 
 # ---------------------------------------------------------------------------------- child side
-class _Emitter:
-    """Writes events to the protocol stream (a dup of the original stdout)."""
-
-    def __init__(self, stream) -> None:
-        self.stream = stream
-
-    def __call__(self, event: str, **fields) -> None:
-        self.stream.write(json.dumps({"event": event, **fields}, allow_nan=False) + "\n")
-        self.stream.flush()
-
-
 def _finite(x: float | None) -> float | None:
     import math
     return None if x is None or not math.isfinite(x) else float(x)
@@ -191,7 +139,7 @@ class _ProxyBaker:
     """Bakes the viewport's proxy in the training process (between steps), at most every
     ``every_s`` seconds, the first at the first snapshot; the cloud goes to PROJECT/model/proxy.npz."""
 
-    def __init__(self, project: Path, every_s: float, n_views: int, emit: _Emitter) -> None:
+    def __init__(self, project: Path, every_s: float, n_views: int, emit: Emitter) -> None:
         self.project, self.every_s, self.n_views, self.emit = project, every_s, n_views, emit
         self.t_last: float | None = None
         self.cameras = None
@@ -220,17 +168,16 @@ class _ProxyBaker:
         self.emit("proxy", path=str(path), step=trainer.step_count, points=len(cloud.points))
 
 
-def _read_commands(control, stream) -> None:
-    """The child's command thread: stdin lines -> TrainControl; EOF (parent gone) -> cancel."""
-    for line in stream:
-        cmd = line.strip()
+def _on_command(control):
+    """stdin commands -> TrainControl; end of input (the parent has gone) -> cancel."""
+    def on(cmd: str) -> None:
         if cmd == "pause":
             control.pause()
         elif cmd == "resume":
             control.resume()
-        elif cmd == "cancel":
+        elif cmd in ("cancel", "eof"):
             control.cancel()
-    control.cancel()
+    return on
 
 
 def child_main(argv: list[str] | None = None) -> int:
@@ -246,26 +193,20 @@ def child_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.nice > 0 and hasattr(os, "nice"):
         os.nice(args.nice)  # before torch starts its threads: they inherit it
-    emit = _Emitter(os.fdopen(os.dup(1), "w", encoding="utf-8"))
-    os.dup2(2, 1)  # stray prints (Python or C) go to the log, never into the protocol
-    sys.stdout = sys.stderr
+    emit = protocol_stream()  # stray prints (Python or C) go to the log, never into the protocol
     try:
         return _train(Path(args.project), Path(args.config), args, emit)
     except BaseException as exc:  # noqa: BLE001 - every failure must reach the parent
-        from cloudstudio.io.errors import UserError
         from cloudstudio.nerf.trainer import TrainingDiverged
-        if isinstance(exc, UserError):
-            emit("error", user=True, what=exc.what, fix=exc.fix, detail="")
-        elif isinstance(exc, TrainingDiverged):
+        if isinstance(exc, TrainingDiverged):
             emit("error", user=True, what=f"Training failed: {exc}.",
                  fix="The last good model is kept; train again with a fresh start.", detail="")
         else:
-            emit("error", user=False, what=f"{type(exc).__name__}: {exc}", fix="",
-                 detail=traceback.format_exc())
+            emit("error", **error_fields(exc))
         return 1
 
 
-def _train(project: Path, config_file: Path, args, emit: _Emitter) -> int:
+def _train(project: Path, config_file: Path, args, emit: Emitter) -> int:
     import contextlib
     import signal
 
@@ -276,7 +217,7 @@ def _train(project: Path, config_file: Path, args, emit: _Emitter) -> int:
     control = TrainControl()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: control.cancel())
-    threading.Thread(target=_read_commands, args=(control, sys.stdin), daemon=True, name="commands").start()
+    start_command_reader(_on_command(control))
     cfg = TrainConfig.from_json(config_file.read_text(encoding="utf-8"), str(config_file))
     trainer = build_trainer(project, cfg, control)
     resumed = trainer.resume()

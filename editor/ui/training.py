@@ -169,20 +169,41 @@ def ingest_job(source: Path, out: Path, max_frames: int = 150) -> Callable[[JobC
 
 
 def label_job(project: Path) -> Callable[[JobContext], Path]:
-    """A JobRunner job that labels a trained project (as `cloudstudio segment PROJECT`): depth
+    """A JobRunner job that labels a trained project (as `cloudstudio segment PROJECT`) in a child
+    process (segmentation.label_process: its Open3D calls hold the GIL for seconds): depth
     rendered from the field over the segmentation's default views and scale, fused into a
-    PanopticScene, saved to PROJECT/labels."""
+    PanopticScene, saved to PROJECT/labels. Cancel stops the process; the old labels stay."""
     project = Path(project)
 
     def job(ctx: JobContext) -> Path:
-        from cloudstudio.segmentation.cli_commands import DEFAULT_SCALE, DEFAULT_VIEWS
-        from cloudstudio.segmentation.nerf_source import NerfDepthSource
-        from cloudstudio.segmentation.pipeline import segment
+        from cloudstudio.io.errors import UserError
+        from cloudstudio.segmentation import label_process
         ctx.progress(0, None, "stage.label")
-        src = NerfDepthSource(project, scale=DEFAULT_SCALE, max_views=DEFAULT_VIEWS, cancel=ctx.cancel_token,
-                              on_view=lambda k, n: ctx.progress(k, n, "stage.label"))
-        scene, _times = segment(src, src.c2w[src.indices])
-        ctx.check_cancelled()
-        return scene.save(project)
+        proc = label_process.start(project, project / "logs" / "label-process.log")
+        outcome = None
+        try:
+            for line in proc.lines():
+                ev = label_process.parse_event(line)
+                if ev["event"] == "progress":
+                    try:
+                        ctx.progress(ev["done"], ev["total"], "stage.label")
+                    except Cancelled:
+                        proc.send("cancel")
+                else:
+                    outcome = ev
+        finally:
+            if outcome is None:
+                proc.send("cancel")
+            code = proc.wait(60.0)
+        if outcome is None:
+            raise UserError(f"Labelling stopped unexpectedly (exit code {code}).",
+                            f"Press Segment to try again. Details are in {proc.log_path}.")
+        if outcome["event"] == "cancelled":
+            raise Cancelled()
+        if outcome["event"] == "error":
+            if outcome.get("user"):
+                raise UserError(outcome["what"], outcome.get("fix", ""))
+            raise RuntimeError(f"{outcome['what']}\n{outcome.get('detail', '')}")
+        return Path(outcome["path"])
 
     return job

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 from cloudstudio.editor.jobs import (
     JobCancelled,
+    JobFailed,
     JobFinished,
     JobPaused,
     JobRunner,
@@ -86,7 +87,6 @@ def test_a_training_process_that_dies_becomes_a_user_error(tmp_path: Path, monke
     import subprocess
     import sys
 
-    from cloudstudio.editor.jobs import JobFailed
     from cloudstudio.nerf import train_process
     (tmp_path / "p").mkdir()
 
@@ -102,3 +102,28 @@ def test_a_training_process_that_dies_becomes_a_user_error(tmp_path: Path, monke
     bridge.run_until(lambda: events and isinstance(events[-1], JobFailed | JobFinished | JobCancelled), 60)
     assert isinstance(events[-1], JobFailed)
     assert "exit code 3" in events[-1].error.what and "train-process.log" in events[-1].error.fix
+
+
+def test_label_job_labels_in_a_child_process_and_cancel_keeps_the_old_labels(scene: Path) -> None:
+    # the scene's 40-step model (the first test) is a poor field: labelling must still finish
+    # cleanly (an empty or nearly empty scene), through the child process, with progress
+    import json
+
+    from cloudstudio.editor.jobs import JobProgress
+    from cloudstudio.editor.ui.training import label_job
+    bridge, events = QueueBridge(), []
+    runner = JobRunner(bridge, events.append, min_interval_s=0.0)
+    runner.start("label", label_job(scene))
+    bridge.run_until(lambda: events and isinstance(events[-1], JobFinished | JobCancelled | JobFailed), 240)
+    assert isinstance(events[-1], JobFinished), events[-1]
+    labels = events[-1].result
+    assert labels == scene / "labels" and (labels / "segments.json").is_file()
+    assert any(isinstance(e, JobProgress) and e.progress.total for e in events)
+    before = (labels / "segments.json").read_bytes()
+    json.loads(before)
+    events.clear()
+    h = runner.start("label", label_job(scene))
+    h.cancel()
+    bridge.run_until(lambda: events and isinstance(events[-1], JobFinished | JobCancelled | JobFailed), 240)
+    assert isinstance(events[-1], JobCancelled | JobFinished)
+    assert (labels / "segments.json").read_bytes() == before or isinstance(events[-1], JobFinished)

@@ -1,0 +1,83 @@
+"""Labelling in a child process (io.child_process), as the editor's Segment button runs it.
+
+Why a process: the pipeline's Open3D calls (TSDF fusion, RANSAC planes, DBSCAN) hold the GIL for
+the whole call, 0.5 to 2 s each here, which froze the editor's window when labelling ran on one
+of its threads.
+
+Protocol (JSON lines on stdout, see io.child_process):
+  ``{"event": "progress", "done": int, "total": int}`` views rendered so far;
+  ``{"event": "done", "path": str}`` the labels saved (PanopticScene.save) under PROJECT/labels;
+  ``{"event": "cancelled"}`` after a ``cancel`` command (or the parent going away);
+  ``{"event": "error", "user": bool, "what": str, "fix": str, "detail": str}``.
+Commands on stdin: ``cancel``. The labels are written only once complete (atomic), so a cancel
+or a crash leaves the previous labels as they were.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+from pathlib import Path
+
+from cloudstudio.io.child_process import ChildProcess, error_fields, protocol_stream, start_command_reader
+
+EVENTS = ("progress", "done", "cancelled", "error")
+
+
+def start(project: Path, log_path: Path, scale: float | None = None, max_views: int | None = None,
+          nice: int = 5) -> ChildProcess:
+    """Start labelling ``project`` (the segmentation's default views and scale unless given)."""
+    args = [str(project), "--nice", str(nice)]
+    if scale is not None:
+        args += ["--scale", str(scale)]
+    if max_views is not None:
+        args += ["--max-views", str(max_views)]
+    return ChildProcess.start("cloudstudio.segmentation.label_process", args, log_path)
+
+
+def parse_event(line: str) -> dict:
+    """One protocol line -> its event dict; ValueError for anything else."""
+    ev = json.loads(line)
+    if not isinstance(ev, dict) or ev.get("event") not in EVENTS:
+        raise ValueError(f"not a labelling event: {line[:80]!r}")
+    return ev
+
+
+def child_main(argv: list[str] | None = None) -> int:
+    from cloudstudio.segmentation.cli_commands import DEFAULT_SCALE, DEFAULT_VIEWS
+    parser = argparse.ArgumentParser(prog="python -m cloudstudio.segmentation.label_process")
+    parser.add_argument("project")
+    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE)
+    parser.add_argument("--max-views", type=int, default=DEFAULT_VIEWS)
+    parser.add_argument("--nice", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.nice > 0 and hasattr(os, "nice"):
+        os.nice(args.nice)
+    emit = protocol_stream()
+    cancel = threading.Event()
+    start_command_reader(lambda cmd: cancel.set() if cmd in ("cancel", "eof") else None)
+    try:
+        from cloudstudio.segmentation.nerf_source import NerfDepthSource
+        from cloudstudio.segmentation.pipeline import segment
+        project = Path(args.project)
+        src = NerfDepthSource(project, scale=args.scale, max_views=args.max_views, cancel=cancel,
+                              on_view=lambda k, n: emit("progress", done=k, total=n))
+        scene, _times = segment(src, src.c2w[src.indices])
+        if cancel.is_set():
+            emit("cancelled")
+            return 0
+        emit("done", path=str(scene.save(project)))
+        return 0
+    except InterruptedError:
+        emit("cancelled")
+        return 0
+    except BaseException as exc:  # noqa: BLE001 - every failure must reach the parent
+        emit("error", **error_fields(exc))
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(child_main())
