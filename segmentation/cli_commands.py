@@ -90,7 +90,6 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
     from cloudstudio.segmentation.fusion import FusionConfig
     from cloudstudio.segmentation.pipeline import SegmentConfig, rendered_depth_config, segment
-    from cloudstudio.segmentation.split2d import Split2DConfig
 
     project = Path(args.project)
     if not args.gt_depth:
@@ -100,7 +99,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     src = _source(args, project)
     base = SegmentConfig() if args.gt_depth else rendered_depth_config()
-    cfg = dataclasses.replace(base, fusion=FusionConfig(voxel=args.voxel), split=Split2DConfig(enabled=not args.no_split))
+    cfg = dataclasses.replace(base, fusion=FusionConfig(voxel=args.voxel),
+                              split=dataclasses.replace(base.split, enabled=not args.no_split))
     print("Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
     scene, times = segment(src, src.c2w[src.indices], cfg)
     out = scene.save(project)
