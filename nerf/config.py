@@ -50,6 +50,14 @@ class FieldConfig:
     appearance_embed_dim: int = 32
     use_average_appearance_embedding: bool = True
     average_init_density: float = 0.01
+    # not nerfstudio's (tcnn runs its MLPs in fp16 on a GPU): the MLP heads named here ("density",
+    # "color") run under CPU bf16 autocast (oneDNN/AMX GEMMs; inputs cast to bf16, outputs back to
+    # float32 for the renderer; hash grid, SH and proposal MLPs stay float32). CPU only: other
+    # devices ignore it. Off in nerfacto; cpu-fast's choice is measured in _cpu_fast's docstring.
+    mlp_bf16: tuple[Literal["density", "color"], ...] = ()
+
+
+MLP_BF16_HEADS = ("density", "color")
 
 
 @dataclass
@@ -293,6 +301,25 @@ def _cpu_fast() -> NerfactoConfig:
     All variants use the fused Adam step (nerf/optim.py). The result, `cloudstudio bench nerf
     --scene bench-room --preset cpu-fast --minutes 5` (load 2.5-4.7): 2035 steps, 29.21 dB / SSIM
     0.881 on the 20 held-out views, 8476 rays/s, peak RSS 1.45 GB (the placeholder: ~23.8 dB).
+
+    bf16 MLP heads (``field.mlp_bf16``, after the fused kernels; 2 torch threads, nice 19).
+    Throughput: `python /tmp/p3b/bf16_ab.py 30`, one trainer, the modes alternating in turns of 2
+    consecutive steps (this early the proposal nets get gradients every other step, so one-step
+    turns give each mode one parity only: /tmp/p3/train_ab.py's 1-step alternation is biased that
+    way), median of 30 turns, load 0.8-1.1 (a run at load 1.9-3.3 gave the same order: 82.5,
+    85.2, 76.3, 73.8 ms). Quality: `python /tmp/p3b/quality.py SPEC@SEED ...` (600 steps back to
+    back, the 20 held-out views, load 2-5.5), PSNR / SSIM:
+
+    | mlp_bf16             | ms/step | rays/s | seed 0 PSNR / SSIM | seed 1 PSNR / SSIM |
+    |----------------------|---------|--------|--------------------|--------------------|
+    | () float32           | 67.7    | 15133  | 23.903 / 0.635     | 24.381 / 0.668     |
+    | ("density",)         | 66.4    | 15424  |                    |                    |
+    | ("color",)           | 63.1    | 16239  | 23.720 / 0.630     |                    |
+    | ("density", "color") | 60.8    | 16829  | 23.488 / 0.610     | 24.668 / 0.683     |
+
+    Both heads fail the 0.2 dB rule at seed 0 (-0.42 dB; +0.29 at seed 1: the seed-to-seed spread
+    of one 600-step run is as large), density alone does not speed up, so cpu-fast takes the
+    colour head only (+7 % rays/s, -0.18 dB at seed 0).
     """
     cfg = NerfactoConfig()
     cfg.train_num_rays_per_batch = 1024
@@ -307,6 +334,7 @@ def _cpu_fast() -> NerfactoConfig:
     # 2 threads, load 2.6-3.4; /tmp/nf/chunk.py)
     cfg.eval_num_rays_per_chunk = 1024
     cfg.mixed_precision = False
+    cfg.field.mlp_bf16 = ("color",)  # measured above
     return cfg
 
 

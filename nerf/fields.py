@@ -20,7 +20,7 @@ from torch import nn
 
 from cloudstudio.nerf import raykernels
 from cloudstudio.nerf.activations import trunc_exp
-from cloudstudio.nerf.config import FieldConfig, ProposalNetConfig
+from cloudstudio.nerf.config import MLP_BF16_HEADS, FieldConfig, ProposalNetConfig
 from cloudstudio.nerf.contraction import contract, to_unit_cube
 from cloudstudio.nerf.encodings import HashGridEncoding, sh_encode
 
@@ -45,12 +45,33 @@ def _fused_linear_available() -> bool:
 _FUSED_LINEAR = _fused_linear_available()
 
 
-def run_mlp(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``net(x)`` for an ``mlp`` (or one nn.Linear), x (n, in) -> (n, out).
+def bf16_usable(x: torch.Tensor) -> bool:
+    """True when ``run_mlp(..., bf16=True)`` really runs in bf16: a CPU tensor and a torch whose
+    CPU autocast supports bfloat16. Other devices (CUDA, meta, ...) run float32 unchanged."""
+    return x.device.type == "cpu" and _BF16_AUTOCAST
 
+
+def _bf16_autocast_available() -> bool:
+    try:
+        return torch.amp.is_autocast_available("cpu")
+    except AttributeError:  # older torch: CPU bf16 autocast has existed since 1.10
+        return True
+
+
+_BF16_AUTOCAST = _bf16_autocast_available()
+
+
+def run_mlp(net: nn.Module, x: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+    """``net(x)`` for an ``mlp`` (or one nn.Linear), x (n, in) -> (n, out), float32 out.
+
+    ``bf16``: on CPU the GEMMs run under bf16 autocast (FieldConfig.mlp_bf16; the output is cast
+    back to x's dtype, relative error ~3e-3); ignored on other devices.
     Without gradients on CPU float32 each Linear + ReLU is one oneDNN call (bias and ReLU fused
     into the GEMM: 0.42x the CPU time of the unfused head on (24576, 31) rows, bit-identical
     output; /tmp probe, reproduced by tests/nerf/test_fields.py's equality check)."""
+    if bf16 and bf16_usable(x):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return net(x).to(x.dtype)
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in net.parameters()))
     if not _FUSED_LINEAR or needs_grad or x.device.type != "cpu" or x.dtype != torch.float32 or x.shape[0] == 0:
         return net(x)
@@ -106,6 +127,10 @@ class NerfactoField(nn.Module):
         self.embedding_appearance = nn.Embedding(max(num_images, 1), self.appearance_dim) if self.appearance_dim else None
         in_color = cfg.sh_degree**2 + cfg.geo_feat_dim + self.appearance_dim
         self.mlp_head = mlp(in_color, 3, cfg.hidden_dim_color, cfg.num_layers_color)
+        unknown = sorted(set(cfg.mlp_bf16) - set(MLP_BF16_HEADS))
+        if unknown:
+            raise ValueError(f"mlp_bf16 names unknown MLP heads {unknown}; use some of {MLP_BF16_HEADS}")
+        self.bf16_density, self.bf16_color = "density" in cfg.mlp_bf16, "color" in cfg.mlp_bf16
 
     def density(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(density (...), geo features (..., geo_feat_dim)) at positions (..., 3)."""
@@ -115,7 +140,7 @@ class NerfactoField(nn.Module):
         return (sigma * inside).reshape(lead), geo.reshape(*lead, geo.shape[-1])
 
     def _density_and_geo(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = run_mlp(self.mlp_base, self.encoding(x))
+        h = run_mlp(self.mlp_base, self.encoding(x), self.bf16_density)
         return self.cfg.average_init_density * trunc_exp(h[:, 0]), h[:, 1:]
 
     def density_unit(self, x: torch.Tensor) -> torch.Tensor:
@@ -142,7 +167,7 @@ class NerfactoField(nn.Module):
         app = self._appearance(cams, d.shape[0], d)
         if app is not None:
             parts.append(app)
-        return torch.sigmoid(run_mlp(self.mlp_head, torch.cat(parts, dim=-1))).reshape(*lead, 3)
+        return torch.sigmoid(run_mlp(self.mlp_head, torch.cat(parts, dim=-1), self.bf16_color)).reshape(*lead, 3)
 
     def forward(self, positions: torch.Tensor, directions: torch.Tensor,
                 camera_indices: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

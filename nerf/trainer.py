@@ -25,8 +25,9 @@ training rays (``RayDataset.attach_sparse_depth``) for the model's depth loss.
 
 Callbacks: ``add_callback(CallbackPoint.BEFORE_STEP, fn)`` etc., ``fn(trainer, step)``; the model's
 proposal annealing, update schedule and occupancy-grid updates are registered this way.
-``mixed_precision`` is not applied yet: everything runs in float32 until bf16's effect on PSNR has
-been measured (DESIGN section 4 asks for bf16, not fp16, where mixed precision is used).
+``mixed_precision`` is not applied: everything runs in float32 except the MLP heads named in
+``model.field.mlp_bf16`` (CPU bf16 autocast, off by default; DESIGN section 4 asks for bf16, not
+fp16, where mixed precision is used; its measured effect is in nerf/config.py's _cpu_fast).
 Timing: ``run`` first calls ``warm_up`` (one untimed forward/backward that loads the C++ kernel),
 so ``train_seconds`` and ``step_seconds`` hold training steps only.
 

@@ -84,3 +84,55 @@ def test_positions_outside_aabb_have_zero_density_without_contraction() -> None:
     f = NerfactoField(_tiny(), num_images=1, contraction="none", aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
     sigma, _ = f.density(torch.tensor([[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]]))
     assert sigma[0] > 0 and sigma[1] == 0
+
+
+def test_bf16_mlp_heads_match_float32_within_1e_2() -> None:
+    """FieldConfig.mlp_bf16: the heads under CPU bf16 autocast give float32 outputs within bf16's
+    rounding of the float32 ones (relative error measured ~3e-3; bound 1e-2), first-layer weight
+    gradients within 3e-2 (1.2e-2 measured: the backward goes through both bf16 layers)."""
+    import dataclasses
+
+    from cloudstudio.nerf.fields import run_mlp
+    torch.manual_seed(3)
+    m = mlp(31, 3, 64, 3)
+    x = torch.randn(512, 31)
+    for grad in (False, True):
+        with torch.set_grad_enabled(grad):
+            a, b = run_mlp(m, x), run_mlp(m, x, bf16=True)
+        assert b.dtype == torch.float32 and b.shape == a.shape
+        assert float((a - b).detach().norm() / a.detach().norm()) < 1e-2
+    f32 = NerfactoField(_tiny(), num_images=2)
+    f16 = NerfactoField(dataclasses.replace(_tiny(), mlp_bf16=("density", "color")), num_images=2)
+    f16.load_state_dict(f32.state_dict())
+    with torch.no_grad():  # a table far from its tiny init, so the heads see real inputs
+        for f in (f32, f16):
+            f.encoding.table.copy_(torch.randn_like(f.encoding.table, generator=torch.Generator().manual_seed(0)))
+    pos = torch.rand(16, 8, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(16, 8, 3), dim=-1)
+    cams = torch.arange(16).remainder(2)[:, None]
+    outs = []
+    for f in (f32, f16):
+        sigma, rgb = f(pos, d, cams)
+        assert sigma.dtype == rgb.dtype == torch.float32
+        (sigma.log().sum() + rgb.sum()).backward()
+        outs.append((sigma, rgb, f.mlp_base[0].weight.grad, f.mlp_head[0].weight.grad))
+    for (a, b), tol in zip(zip(*outs), (1e-2, 1e-2, 3e-2, 3e-2)):  # weight gradients: 1.2e-2 measured
+        assert float((a - b).detach().norm() / a.detach().norm()) < tol
+
+
+def test_bf16_switch_is_ignored_off_the_cpu_and_checked() -> None:
+    import dataclasses
+
+    import pytest
+
+    from cloudstudio.nerf.fields import bf16_usable, run_mlp
+    m = mlp(8, 3, 16, 2).to("meta")
+    x = torch.empty(4, 8, device="meta")
+    assert not bf16_usable(x)
+    y = run_mlp(m, x, bf16=True)  # runs the float32 path: no CPU autocast on a meta/CUDA tensor
+    assert y.dtype == torch.float32 and y.shape == (4, 3) and y.device.type == "meta"
+    if torch.cuda.is_available():
+        mc, xc = mlp(8, 3, 16, 2).cuda(), torch.randn(4, 8, device="cuda")
+        assert torch.equal(run_mlp(mc, xc, bf16=True), run_mlp(mc, xc))
+    with pytest.raises(ValueError, match="mlp_bf16"):
+        NerfactoField(dataclasses.replace(_tiny(), mlp_bf16=("proposal",)), num_images=1)

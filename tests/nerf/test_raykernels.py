@@ -115,6 +115,7 @@ def test_fused_mlp_equals_module() -> None:
 def _tiny_model() -> NerfactoModel:
     cfg = preset("cpu-fast")
     cfg.field.grid.log2_hashmap_size = 12
+    cfg.field.mlp_bf16 = ()  # float32 kernels vs torch: bf16 rounding would hide (or fake) a mismatch
     torch.manual_seed(0)
     model = NerfactoModel(cfg, num_images=3)
     for p in model.parameters():  # a non-trivial field: densities well above the init

@@ -242,3 +242,24 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(data, transforms, tmp_pat
     assert t.step_count >= 6 and t.step_count % 2 == 0  # a periodic checkpoint, intact
     before = t.step_count
     assert not t.step().skipped and t.step_count == before + 1
+
+
+def test_bf16_heads_are_recorded_in_the_checkpoint_and_used_on_resume_and_load(data, tmp_path) -> None:
+    from cloudstudio.nerf.render_api import TrainedModel
+    train, held = data
+    cfg = tiny_config(max_steps=2)
+    cfg.model.field.mlp_bf16 = ("density",)
+    a = Trainer(cfg, train, held, tmp_path / "model")
+    assert (a.model.field.bf16_density, a.model.field.bf16_color) == (True, False)
+    a.run()
+    saved = TrainConfig.from_json((tmp_path / "model" / ckpt.CONFIG_NAME).read_text())
+    assert saved.model.field.mlp_bf16 == ("density",)
+    state = ckpt.load_checkpoint(tmp_path / "model")
+    assert TrainConfig.from_json(state["config_json"]).model.field.mlp_bf16 == ("density",)
+    cfg4 = tiny_config(max_steps=4)
+    cfg4.model.field.mlp_bf16 = ("density",)
+    b = Trainer(cfg4, train, held, tmp_path / "model")
+    assert b.resume() and b.step_count == 2 and b.model.field.bf16_density and not b.model.field.bf16_color
+    assert math.isfinite(b.step().loss)
+    tm = TrainedModel.load(tmp_path / "model", "cpu")
+    assert tm.model.field.bf16_density and not tm.model.field.bf16_color
