@@ -379,7 +379,7 @@ async def _host_role(a) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "model").mkdir()
         (Path(tmp) / "project.json").write_text('{"schema": 1}')
-        (Path(tmp) / "model" / "field.pt").write_bytes(os.urandom(int(a.scene_mb * 1e6)))
+        (Path(tmp) / "model" / "checkpoint.pt").write_bytes(os.urandom(int(a.scene_mb * 1e6)))
         scene = BytesScene(pack_scene(tmp), "natlab")
     burned: list[str] = []
 

@@ -36,7 +36,7 @@ def make_project(root: Path) -> Path:
     (proj / "model").mkdir(parents=True)
     (proj / "project.json").write_text(json.dumps({"schema": 1, "name": "room"}))
     # 300 000 random bytes: incompressible, so the package needs ceil(~300 kB / 16384) = 19 chunks
-    (proj / "model" / "field.pt").write_bytes(os.urandom(300_000))
+    (proj / "model" / "checkpoint.pt").write_bytes(os.urandom(300_000))
     (proj / "frames").mkdir()
     (proj / "frames" / "secret.png").write_bytes(b"not for viewers")  # not whitelisted
     return proj
@@ -115,8 +115,8 @@ def test_three_viewers_scene_control_and_rejoin(tmp_path: Path) -> None:
         # scene: unpacked byte-identical, whitelist only, hash-checked; viewer2 used its cache
         for v, lg in zip(viewers, logs):
             folder = next(e.folder for e in lg if isinstance(e, SceneUnpacked))
-            assert (folder / "model" / "field.pt").read_bytes() == \
-                (tmp_path / "project" / "model" / "field.pt").read_bytes()
+            assert (folder / "model" / "checkpoint.pt").read_bytes() == \
+                (tmp_path / "project" / "model" / "checkpoint.pt").read_bytes()
             assert not (folder / "frames").exists()
         assert viewers[0].cache.has(scene.sha256)
         chunks_to = {p: link.stats.sent for p, link in host.links.items()}
