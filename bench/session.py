@@ -74,7 +74,7 @@ async def run_bench(n_viewers: int, seconds: float, scene_mb: float, work: Path)
     proj = work / "project"
     (proj / "model").mkdir(parents=True)
     (proj / "project.json").write_text('{"schema": 1}')
-    (proj / "model" / "field.pt").write_bytes(os.urandom(int(scene_mb * 1e6)))
+    (proj / "model" / "checkpoint.pt").write_bytes(os.urandom(int(scene_mb * 1e6)))
     scene = BytesScene(pack_scene(proj), "bench")
     mailbox = await LocalMailbox().start()
     sent_at: dict[int, float] = {}
