@@ -75,6 +75,7 @@ def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None
     try:
         with stage as record:
             summary = trainer.run(on_progress)
+            _save_proxy(project, trainer)
             record.update({"reason": summary.reason.value, "steps": summary.steps,
                            "train_seconds": round(summary.seconds, 1), "eval_psnr": summary.eval_psnr,
                            "preset": cfg.preset})
@@ -82,6 +83,17 @@ def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None
     finally:
         if proj is not None:
             proj.close_log()
+
+
+def _save_proxy(project: Path, trainer) -> None:
+    """PROJECT/model/proxy.npz for the editor (it shows it on opening instead of baking); a
+    failure here only costs the editor that bake, so it is logged, not raised."""
+    import logging
+    try:
+        from cloudstudio.nerf.proxy import save_trainer_proxy
+        save_trainer_proxy(project, trainer)
+    except Exception as exc:  # noqa: BLE001
+        logging.getLogger(__name__).warning("could not save the viewport proxy: %s", exc)
 
 
 DEMO_EXPORT_VIEWS = 20  # bench export on bench-room: 20 views give the same mesh Chamfer as 40 in 2/3 of the time

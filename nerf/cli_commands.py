@@ -217,6 +217,11 @@ def cmd_train(args: argparse.Namespace) -> int:
                 record["error"] = str(exc)
                 return 1
             record.update(_report(trainer, summary, model_dir, args.final_eval))
+            try:  # the editor shows this proxy on opening the project instead of baking one
+                from cloudstudio.nerf.proxy import save_trainer_proxy
+                save_trainer_proxy(project, trainer)
+            except Exception as exc:  # noqa: BLE001 - only the editor's start-up bake depends on it
+                print(f"(The viewport proxy was not saved: {exc})", file=sys.stderr)
     finally:
         if proj is not None:
             proj.close_log()

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 from cloudstudio.nerf.bake import (
@@ -114,3 +115,30 @@ def proxy_cameras(cameras: Sequence[Camera], n: int) -> list[Camera]:
     """Up to ``n`` cameras spread evenly over the capture order (the proxy's views)."""
     cams = list(cameras)
     return cams[:: max(1, len(cams) // max(1, n))][:n]
+
+
+PROXY_NAME = "proxy.npz"  # PROJECT/model/proxy.npz: the proxy of the latest model, with its step
+
+
+def save_proxy(project: Path, tm, cameras: Sequence[Camera], step: int) -> tuple[Path, int]:
+    """Bake the proxy of ``tm`` over ``cameras`` and write PROJECT/model/proxy.npz atomically
+    (``points`` (N, 3) float32, ``colors`` (N, 3) uint8, ``step``): the editor shows it on opening
+    the project instead of baking. Returns (path, number of points)."""
+    import io
+
+    from cloudstudio.io.atomic import atomic_write_bytes
+    cloud = bake_proxy(tm, cameras)
+    buf = io.BytesIO()
+    np.savez(buf, points=cloud.points, colors=cloud.colors, step=np.int64(step))
+    path = Path(project) / "model" / PROXY_NAME
+    atomic_write_bytes(path, buf.getvalue())
+    return path, len(cloud.points)
+
+
+def save_trainer_proxy(project: Path, trainer, n_views: int = 12) -> tuple[Path, int]:
+    """``save_proxy`` of a trainer's current model over ``n_views`` of the project's cameras."""
+    from cloudstudio.nerf.data import load_project_scene
+    from cloudstudio.nerf.render_api import TrainedModel
+    scene = load_project_scene(project)
+    cams = proxy_cameras(list(zip(scene.intrinsics, scene.c2w)), n_views)
+    return save_proxy(project, TrainedModel.from_trainer(trainer), cams, trainer.step_count)

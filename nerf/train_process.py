@@ -48,7 +48,6 @@ from cloudstudio.io.child_process import ChildProcess, Emitter, error_fields, pr
 EVENTS = ("started", "progress", "snapshot", "proxy", "done", "error")
 COMMANDS = ("pause", "resume", "cancel")
 SNAPSHOT_NAME = "preview.pt"
-PROXY_NAME = "proxy.npz"
 
 
 class ProtocolError(ValueError):
@@ -149,23 +148,15 @@ class _ProxyBaker:
         now = time.monotonic()
         if self.every_s < 0 or (not final and self.t_last is not None and now - self.t_last < self.every_s):
             return
-        import io
-
-        import numpy as np
-        from cloudstudio.io.atomic import atomic_write_bytes
-        from cloudstudio.nerf.proxy import bake_proxy, proxy_cameras
         from cloudstudio.nerf.data import load_project_scene
+        from cloudstudio.nerf.proxy import proxy_cameras, save_proxy
         from cloudstudio.nerf.render_api import TrainedModel
         if self.cameras is None:
             scene = load_project_scene(self.project)
             self.cameras = proxy_cameras(list(zip(scene.intrinsics, scene.c2w)), self.n_views)
-        cloud = bake_proxy(TrainedModel.from_trainer(trainer), self.cameras)
-        buf = io.BytesIO()
-        np.savez(buf, points=cloud.points, colors=cloud.colors, step=np.int64(trainer.step_count))
-        path = self.project / "model" / PROXY_NAME
-        atomic_write_bytes(path, buf.getvalue())
+        path, n = save_proxy(self.project, TrainedModel.from_trainer(trainer), self.cameras, trainer.step_count)
         self.t_last = time.monotonic()
-        self.emit("proxy", path=str(path), step=trainer.step_count, points=len(cloud.points))
+        self.emit("proxy", path=str(path), step=trainer.step_count, points=n)
 
 
 def _on_command(control):

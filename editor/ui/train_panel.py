@@ -141,7 +141,8 @@ class TrainPanel:
         """Show the proxy the training process saved for this very model (same step), if any:
         opening a trained project then needs no bake (a bake beside the first field renders
         stalled the window 0.5-1 s)."""
-        from cloudstudio.nerf.train_process import PROXY_NAME, ProtocolError, load_proxy
+        from cloudstudio.nerf.proxy import PROXY_NAME
+        from cloudstudio.nerf.train_process import ProtocolError, load_proxy
         path = None if self.app.project is None else self.app.project / "model" / PROXY_NAME
         if path is None or not path.is_file():
             return False

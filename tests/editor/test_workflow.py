@@ -48,3 +48,7 @@ def test_train_project_resumes_with_the_models_own_config(tmp_path: Path) -> Non
     # asked for the "nerfacto" preset, but the saved tiny cpu-fast config wins and runs to its own 3 steps
     rec = workflow.train_project(root, preset="nerfacto", minutes=1.0)
     assert rec["preset"] == "cpu-fast" and rec["steps"] == 3 and rec["reason"] == "max_steps"
+    # and it left the editor a proxy of that very model (shown on opening, no bake)
+    from cloudstudio.nerf.train_process import load_proxy
+    points, colors, step = load_proxy(root / "model" / "proxy.npz")
+    assert step == 3 and points.shape == colors.shape and points.shape[1:] == (3,)
