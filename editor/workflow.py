@@ -14,7 +14,7 @@ thread to pause, resume or cancel training.
 
 from __future__ import annotations
 
-import contextlib
+import logging
 import json
 import sys
 from collections.abc import Callable
@@ -55,9 +55,9 @@ def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None
     A model already trained with another preset is resumed with its own preset (its config wins),
     so re-running the demo never throws a model away. ``on_progress(nerf.trainer.Progress)`` runs on
     this thread after every step."""
-    from cloudstudio.io.project import PROJECT_FILE, Project
     from cloudstudio.nerf import checkpoint as ckpt
-    from cloudstudio.nerf.cli_commands import build_trainer
+    from cloudstudio.nerf.cli_commands import build_trainer, train_stage
+    from cloudstudio.nerf.proxy import try_save_trainer_proxy
     from cloudstudio.nerf.trainer import TrainConfig
 
     project = Path(project)
@@ -69,31 +69,16 @@ def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None
         cfg = TrainConfig.for_preset(preset)
     cfg.minutes, cfg.early_stop = minutes, early_stop
     trainer = build_trainer(project, cfg, control)
-    trainer.resume()
-    proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None
-    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
-    try:
-        with stage as record:
-            summary = trainer.run(on_progress)
-            _save_proxy(project, trainer)
-            record.update({"reason": summary.reason.value, "steps": summary.steps,
-                           "train_seconds": round(summary.seconds, 1), "eval_psnr": summary.eval_psnr,
-                           "preset": cfg.preset})
-            return dict(record)
-    finally:
-        if proj is not None:
-            proj.close_log()
-
-
-def _save_proxy(project: Path, trainer) -> None:
-    """PROJECT/model/proxy.npz for the editor (it shows it on opening instead of baking); a
-    failure here only costs the editor that bake, so it is logged, not raised."""
-    import logging
-    try:
-        from cloudstudio.nerf.proxy import save_trainer_proxy
-        save_trainer_proxy(project, trainer)
-    except Exception as exc:  # noqa: BLE001
-        logging.getLogger(__name__).warning("could not save the viewport proxy: %s", exc)
+    resumed = trainer.resume()
+    with train_stage(project, trainer, cfg, resumed, "train (demo)") as record:
+        summary = trainer.run(on_progress)
+        why = try_save_trainer_proxy(project, trainer)  # the editor shows it on opening, no bake
+        if why is not None:
+            logging.getLogger(__name__).warning("could not save the viewport proxy: %s", why)
+        record.update({"reason": summary.reason.value, "steps": summary.steps,
+                       "train_seconds": round(summary.seconds, 1), "eval_psnr": summary.eval_psnr,
+                       "preset": cfg.preset})
+        return dict(record)
 
 
 DEMO_EXPORT_VIEWS = 20  # bench export on bench-room: 20 views give the same mesh Chamfer as 40 in 2/3 of the time

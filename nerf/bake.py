@@ -134,8 +134,9 @@ def valid_pixels(view: RGBDView, min_accumulation: float, depth_edge: float) -> 
 
 
 def render_rgbd(tm, cameras: Sequence[Camera], scale: float = 0.5, cancel: threading.Event | None = None,
-                progress: Progress | None = None) -> list[RGBDView] | None:
-    """Render every camera at ``scale`` of its resolution; None when cancelled."""
+                progress: Progress | None = None, chunk: int | None = None) -> list[RGBDView] | None:
+    """Render every camera at ``scale`` of its resolution (``chunk`` rays per call, default the
+    model's); None when cancelled."""
     from cloudstudio.nerf.render_api import render_view
 
     views = []
@@ -144,7 +145,7 @@ def render_rgbd(tm, cameras: Sequence[Camera], scale: float = 0.5, cancel: threa
         if scale != 1.0:
             small = small.scaled(max(1, round(intr.width * scale)) / intr.width,
                                  max(1, round(intr.height * scale)) / intr.height)
-        r = render_view(tm, small, np.asarray(c2w, np.float64), cancel=cancel)
+        r = render_view(tm, small, np.asarray(c2w, np.float64), chunk=chunk, cancel=cancel)
         if r is None:
             return None
         views.append(RGBDView(np.clip(r.rgb * 255 + 0.5, 0, 255).astype(np.uint8), r.depth,

@@ -16,6 +16,7 @@ render: depth is written as a 16-bit PNG holding the distance along the ray in c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import sys
@@ -94,6 +95,30 @@ def default_preset(device: str) -> str:
     """cpu-fast when training runs on a CPU, nerfacto on a CUDA GPU."""
     from cloudstudio.nerf.trainer import resolve_device
     return "nerfacto" if resolve_device(device).type == "cuda" else "cpu-fast"
+
+
+@contextlib.contextmanager
+def train_stage(project: Path, trainer, cfg, resumed: bool, who: str = "train"):
+    """The project's "train" stage record and log around a training run (`cloudstudio train`, the
+    demo, the editor's training process): logs the config at the start and every held-out
+    evaluation, yields the record dict to fill. A bare dataset folder (transforms.json, no
+    project.json) gets a plain dict and no log."""
+    from cloudstudio.io.project import PROJECT_FILE, Project
+    from cloudstudio.nerf.trainer import CallbackPoint
+    proj = Project.open(project) if (Path(project) / PROJECT_FILE).is_file() else None
+    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
+    try:
+        with stage as record:
+            if proj is not None:
+                log = proj.logger()
+                log.info("%s: resumed=%s at step %d, config %s", who, resumed, trainer.step_count,
+                         json.dumps(json.loads(cfg.to_json())))
+                trainer.add_callback(CallbackPoint.AFTER_EVAL, lambda t, step: log.info(
+                    "train: step %d, %.1f s, held-out PSNR %.3f dB", step, t.train_seconds, t.last_eval_psnr))
+            yield record
+    finally:
+        if proj is not None:
+            proj.close_log()
 
 
 def build_trainer(project: Path, cfg, control=None):
@@ -177,12 +202,9 @@ def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import contextlib
     import shutil
 
-    from cloudstudio.io.project import PROJECT_FILE, Project
     from cloudstudio.nerf.trainer import (
-        CallbackPoint,
         StopReason,
         TrainControl,
         TrainingDiverged,
@@ -198,33 +220,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"{'Resuming at step ' + str(trainer.step_count) if resumed else 'Starting'}: preset {cfg.preset}, "
           f"method {cfg.method}, scene fit {trainer.fit.reasons or 'nerfacto defaults'}, "
           f"{len(trainer.train_data)} training views, device {trainer.device}", file=sys.stderr)
-    # a bare dataset folder (transforms.json) has no project.json: no stage record, no log
-    proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None
-    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
-    try:
-        with stage as record:
-            if proj is not None:
-                log = proj.logger()
-                log.info("train: resumed=%s at step %d, config %s", resumed, trainer.step_count,
-                         json.dumps(json.loads(cfg.to_json())))
-                trainer.add_callback(CallbackPoint.AFTER_EVAL, lambda t, step: log.info(
-                    "train: step %d, %.1f s, held-out PSNR %.3f dB", step, t.train_seconds, t.last_eval_psnr))
-            try:
-                summary = _run_with_sigint(trainer, _ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet))
-            except TrainingDiverged as exc:
-                print(f"\nTraining failed: {exc}. The last good model is still in {model_dir}; try --fresh "
-                      "with another --seed, or report the project.", file=sys.stderr)
-                record["error"] = str(exc)
-                return 1
-            record.update(_report(trainer, summary, model_dir, args.final_eval))
-            try:  # the editor shows this proxy on opening the project instead of baking one
-                from cloudstudio.nerf.proxy import save_trainer_proxy
-                save_trainer_proxy(project, trainer)
-            except Exception as exc:  # noqa: BLE001 - only the editor's start-up bake depends on it
-                print(f"(The viewport proxy was not saved: {exc})", file=sys.stderr)
-    finally:
-        if proj is not None:
-            proj.close_log()
+    with train_stage(project, trainer, cfg, resumed) as record:
+        try:
+            summary = _run_with_sigint(trainer, _ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet))
+        except TrainingDiverged as exc:
+            print(f"\nTraining failed: {exc}. The last good model is still in {model_dir}; try --fresh "
+                  "with another --seed, or report the project.", file=sys.stderr)
+            record["error"] = str(exc)
+            return 1
+        record.update(_report(trainer, summary, model_dir, args.final_eval))
+        from cloudstudio.nerf.proxy import try_save_trainer_proxy
+        why = try_save_trainer_proxy(project, trainer)
+        if why is not None:
+            print(f"(The viewport proxy was not saved: {why})", file=sys.stderr)
     return 130 if summary.reason is StopReason.CANCELLED else 0
 
 

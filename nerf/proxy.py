@@ -28,6 +28,7 @@ from cloudstudio.nerf.bake import (
     RGBDView,
     _views_points,
     default_voxel,
+    render_rgbd,
 )
 
 
@@ -95,19 +96,9 @@ def bake_proxy(tm, cameras: Sequence[Camera], scale: float = 0.125, cancel: thre
     rendered at ``scale`` in small chunks, no normals (the proxy is drawn unlit). During training
     the training process bakes it (nerf.train_process), so none of this runs beside the GUI's
     main loop; the editor bakes it itself only for a model it opens. None if cancelled."""
-    from cloudstudio.nerf.render_api import render_view
-    views = []
-    for k, (intr, c2w) in enumerate(cameras):
-        small = intr.without_distortion()
-        small = small.scaled(max(1, round(intr.width * scale)) / intr.width,
-                             max(1, round(intr.height * scale)) / intr.height)
-        r = render_view(tm, small, np.asarray(c2w, np.float64), chunk=PROXY_CHUNK_RAYS, cancel=cancel)
-        if r is None:
-            return None
-        views.append(RGBDView(np.clip(r.rgb * 255 + 0.5, 0, 255).astype(np.uint8), r.depth,
-                              r.accumulation, small, np.asarray(c2w, np.float64)))
-        if progress is not None:
-            progress(k + 1, len(cameras))
+    views = render_rgbd(tm, cameras, scale, cancel, progress, chunk=PROXY_CHUNK_RAYS)
+    if views is None:
+        return None
     return quick_cloud_from_views(views, min_accumulation, min_count=min_count)
 
 
@@ -142,3 +133,13 @@ def save_trainer_proxy(project: Path, trainer, n_views: int = 12) -> tuple[Path,
     scene = load_project_scene(project)
     cams = proxy_cameras(list(zip(scene.intrinsics, scene.c2w)), n_views)
     return save_proxy(project, TrainedModel.from_trainer(trainer), cams, trainer.step_count)
+
+
+def try_save_trainer_proxy(project: Path, trainer, n_views: int = 12) -> str | None:
+    """``save_trainer_proxy`` after a training run; None on success, else why it failed (only
+    the editor's start-up bake depends on the file, so callers report this, never raise)."""
+    try:
+        save_trainer_proxy(project, trainer, n_views)
+    except Exception as exc:  # noqa: BLE001 - see the docstring
+        return str(exc)
+    return None

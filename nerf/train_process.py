@@ -198,12 +198,10 @@ def child_main(argv: list[str] | None = None) -> int:
 
 
 def _train(project: Path, config_file: Path, args, emit: Emitter) -> int:
-    import contextlib
     import signal
 
-    from cloudstudio.io.project import PROJECT_FILE, Project
-    from cloudstudio.nerf.cli_commands import build_trainer
-    from cloudstudio.nerf.trainer import CallbackPoint, TrainConfig, TrainControl
+    from cloudstudio.nerf.cli_commands import build_trainer, train_stage
+    from cloudstudio.nerf.trainer import TrainConfig, TrainControl
 
     control = TrainControl()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -239,23 +237,11 @@ def _train(project: Path, config_file: Path, args, emit: Emitter) -> int:
         if now - clock["snapshot"] >= args.snapshot_every:
             snapshot()
 
-    proj = Project.open(project) if (project / PROJECT_FILE).is_file() else None
-    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
-    try:
-        with stage as record:
-            if proj is not None:
-                log = proj.logger()
-                log.info("train (editor process): resumed=%s at step %d, config %s", resumed,
-                         trainer.step_count, json.dumps(json.loads(cfg.to_json())))
-                trainer.add_callback(CallbackPoint.AFTER_EVAL, lambda t, step: log.info(
-                    "train: step %d, %.1f s, held-out PSNR %.3f dB", step, t.train_seconds, t.last_eval_psnr))
-            summary = trainer.run(on_progress)
-            record.update(reason=summary.reason.value, steps=summary.steps,
-                          train_seconds=round(summary.seconds, 1), eval_psnr=_finite(summary.eval_psnr),
-                          preset=cfg.preset, editor=True)
-    finally:
-        if proj is not None:
-            proj.close_log()
+    with train_stage(project, trainer, cfg, resumed, "train (editor process)") as record:
+        summary = trainer.run(on_progress)
+        record.update(reason=summary.reason.value, steps=summary.steps,
+                      train_seconds=round(summary.seconds, 1), eval_psnr=_finite(summary.eval_psnr),
+                      preset=cfg.preset, editor=True)
     flush(cfg.total_steps)
     snapshot(final=True)
     emit("done", record={k: v for k, v in dict(record).items() if isinstance(v, str | int | float | bool | None)})
