@@ -23,6 +23,9 @@ Measures:
   ``curve_steps``: the same points as [step, seconds, psnr]; ``curve_cpu``: [[CPU seconds of the
   steps (all threads of this process), psnr], ...], the steadier clock on a shared machine.
 - ``test_psnr`` / ``test_ssim``: means over every held-out image rendered in full at the end.
+- ``at_minutes`` (with ``--report-at 5,15``): the same full held-out evaluation when the train
+  seconds first pass each mark, [{"minutes", "step", "train_seconds", "test_psnr", "test_ssim"}, ...];
+  its rendering time is not counted in train seconds (like the curve's).
 - ``rays_per_s``: batch size / median step time (steps after the first 4).
 - ``render_ms``: one frame at 80x60, 320x240 and 640x480 from the first held-out pose
   (``render_api.render_view`` on a snapshot; median of 5 after one untimed render), and
@@ -73,6 +76,9 @@ def add_parser(bench_subparsers) -> None:
     p.add_argument("--preset", choices=PRESETS, default="cpu-fast")
     p.add_argument("--minutes", type=float, default=5.0, help="training-time budget in minutes (default 5)")
     p.add_argument("--max-steps", type=int, default=None, help="also stop after this many steps")
+    p.add_argument("--report-at", default=None, metavar="MINUTES",
+                   help="also evaluate every held-out view in full at these training minutes, e.g. 5,15 "
+                        "(JSON 'at_minutes'; one 30-minute run then reports 5, 15 and 30 minutes)")
     p.add_argument("--image-scale", type=float, default=None,
                    help=f"resize images by this factor (default {REAL_SCALE} for cup/figurine, 1 for synthetic)")
     p.add_argument("--json", required=True, help="write the results here")
@@ -161,11 +167,30 @@ def _warm_up(trainer) -> float:
     return round(time.perf_counter() - t0, 3)
 
 
-def _train_with_curve(trainer, dt: float, dn: float, at_steps: set[int]):
+def parse_report_at(text: str | None) -> list[float]:
+    """"5,15" -> [5.0, 15.0] (sorted, positive); InputError on anything else."""
+    from cloudstudio.io.errors import InputError
+
+    if not text:
+        return []
+    try:
+        marks = sorted(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise InputError(f"--report-at {text!r} is not a list of minutes.", "Write it like 5,15.") from None
+    if not marks or marks[0] <= 0:
+        raise InputError(f"--report-at {text!r}: the minutes must be positive.", "Write it like 5,15.")
+    return marks
+
+
+def _train_with_curve(trainer, dt: float, dn: float, at_steps: set[int], report_at: list[float] | None = None,
+                      report=None):
     """trainer.run, evaluating the fixed held-out rays every ``dt`` train seconds, every ``dn``
-    steps and at the steps ``at_steps``; -> (summary, [[step, seconds, psnr, cpu seconds], ...])."""
+    steps and at the steps ``at_steps``, and calling ``report(minutes)`` once when the train
+    seconds first pass each of ``report_at`` (minutes); -> (summary, [[step, seconds, psnr, cpu
+    seconds], ...])."""
     points: list[list[float]] = []
     due = {"t": dt, "n": dn}
+    marks = list(report_at or [])
 
     def point() -> list[float]:
         cpu = round(sum(trainer.step_cpu_seconds), 3)
@@ -180,6 +205,8 @@ def _train_with_curve(trainer, dt: float, dn: float, at_steps: set[int]):
                 due["t"] += dt
             while due["n"] <= n:
                 due["n"] += dn
+        while marks and t >= marks[0] * 60:
+            report(marks.pop(0))
 
     summary = trainer.run(on_progress)
     if not points or points[-1][0] != trainer.step_count:
@@ -189,8 +216,11 @@ def _train_with_curve(trainer, dt: float, dn: float, at_steps: set[int]):
 
 def train_ours(preset: str, train, held, minutes: float | None, max_steps: int | None, device: str,
                image_scale: float, eval_rays: int | None = None, at_steps: set[int] | None = None,
-               schedule: bool = True) -> tuple[object, object, list[list[float]], float]:
-    """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds)."""
+               schedule: bool = True, report_at: list[float] | None = None,
+               at_minutes: list[dict] | None = None) -> tuple[object, object, list[list[float]], float]:
+    """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds).
+    Each mark of ``report_at`` (minutes) appends a full held-out evaluation to ``at_minutes``."""
+    from cloudstudio.nerf.evaluate import evaluate_views
     from cloudstudio.nerf.trainer import TrainConfig, Trainer
 
     cfg = TrainConfig.for_preset(preset, minutes=minutes, device=device, early_stop=False, image_scale=image_scale)
@@ -202,7 +232,16 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
     warm = _warm_up(trainer)
     dt = minutes * 60 / CURVE_POINTS if (schedule and minutes is not None) else math.inf
     dn = max(1, math.ceil(max_steps / CURVE_POINTS)) if (schedule and max_steps is not None) else math.inf
-    summary, points = _train_with_curve(trainer, dt, dn, at_steps or set())
+
+    def report(minutes: float) -> None:
+        scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk)
+        at_minutes.append({"minutes": minutes, "step": trainer.step_count,
+                           "train_seconds": round(trainer.train_seconds, 3),
+                           "test_psnr": scores.mean_psnr, "test_ssim": scores.mean_ssim, "load": _loadavg()})
+        print(f"at {minutes:g} min (step {trainer.step_count}): test PSNR {scores.mean_psnr:.2f} dB, "
+              f"SSIM {scores.mean_ssim:.4f}", flush=True)
+
+    summary, points = _train_with_curve(trainer, dt, dn, at_steps or set(), report_at, report)
     return trainer, summary, points, warm
 
 
@@ -268,9 +307,12 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
     scene, train_idx, test_idx, split = load_scene(args.scene, work, Path(args.data) if args.data else None,
                                                    dict(scene_overrides or {}))
     train, held = build_datasets(scene, train_idx, test_idx, scale)
+    report_at = parse_report_at(getattr(args, "report_at", None))
+    at_minutes: list[dict] = []
     load_before = _loadavg()
     trainer, summary, points, warm = train_ours(args.preset, train, held, args.minutes, args.max_steps,
-                                                args.device, scale, eval_rays)
+                                                args.device, scale, eval_rays, report_at=report_at,
+                                                at_minutes=at_minutes)
     scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     intr = held.intrinsics[0]
@@ -286,6 +328,8 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
               "eval_rays": trainer.cfg.eval_rays, "seed": trainer.cfg.seed,
               "preset_config": dataclasses.asdict(trainer.cfg.model), "nerf_source_sha256": source_sha,
               "load": {"before": load_before, "after_ours": _loadavg()}}
+    if report_at:
+        result["at_minutes"] = at_minutes
     if not getattr(args, "no_render_times", False):
         result["render_ms"] = render_times(trainer, scene, test_idx)
     del trainer
@@ -336,6 +380,8 @@ def print_table(result: dict) -> None:
             ("test PSNR (dB)", f"{result['test_psnr']:.2f}"), ("test SSIM", f"{result['test_ssim']:.4f}"),
             ("peak RSS (MB)", f"{result['peak_rss_mb']:.0f}"), ("stopped by", result["stop_reason"])]
     rows += [(f"render {k} (ms)", f"{v:.0f}") for k, v in result.get("render_ms", {}).items()]
+    rows += [(f"at {a['minutes']:g} min", f"{a['test_psnr']:.2f} dB, SSIM {a['test_ssim']:.4f}, step {a['step']}")
+             for a in result.get("at_minutes", [])]
     if "vs" in result:
         vs, ns = result["vs"], result["nerfstudio"]
         ratio = vs["time_to_nerfstudio_psnr_ratio"]

@@ -219,3 +219,38 @@ def test_missing_nerfstudio_env_says_how_to_install(tmp_path) -> None:
     with pytest.raises(InputError, match="install_nerfstudio.sh"):
         bench_ns.run(tmp_path / "transforms.json", tmp_path / "w", torch.zeros((1, 3), dtype=torch.int64),
                      1.0, None, 1.0, 1, 0, env=str(tmp_path / "no-env"))
+
+
+def test_report_at_parsing() -> None:
+    assert bench_nerf.parse_report_at(None) == [] and bench_nerf.parse_report_at("") == []
+    assert bench_nerf.parse_report_at("15, 5") == [5.0, 15.0]
+    for bad in ("five", "0,5", "-1"):
+        with pytest.raises(InputError):
+            bench_nerf.parse_report_at(bad)
+
+
+def test_report_at_fires_once_per_mark_when_train_seconds_pass_it() -> None:
+    """A fake trainer whose steps take 50 s: marks at 1 and 2.5 minutes fire after the steps that
+    first reach 60 s (step 2) and 150 s (step 3), once each; the curve is unaffected."""
+
+    class FakeTrainer:
+        def __init__(self) -> None:
+            self.step_count, self.train_seconds, self.step_cpu_seconds = 0, 0.0, []
+
+        def evaluate(self) -> float:
+            return 20.0 + self.step_count
+
+        def run(self, on_progress):
+            for _ in range(5):
+                self.step_count += 1
+                self.train_seconds += 50.0
+                self.step_cpu_seconds.append(1.0)
+                on_progress(None)
+            return "summary"
+
+    fired: list[tuple[float, int]] = []
+    t = FakeTrainer()
+    summary, points = bench_nerf._train_with_curve(t, math.inf, math.inf, set(), [1.0, 2.5],
+                                                   lambda m: fired.append((m, t.step_count)))
+    assert summary == "summary" and fired == [(1.0, 2), (2.5, 3)]
+    assert [p[0] for p in points] == [5]  # only the final curve point: dt and dn are infinite
