@@ -11,10 +11,13 @@ A scene is rendered by name (io.synthetic.named_scene: "room-<layout>-<seed>", "
   an existing model in ``--work`` is resumed up to that budget, so a rerun does not retrain),
   then depth and colour are RENDERED from the field (segmentation.nerf_source) at
   ``render_scale`` of the capture size. "seconds" = what a user waits after training: rendering
-  the training views used + fusion + stuff + things. Test views are scored at the render scale
-  (ground-truth masks resized, nearest) with masks from RENDERED test depth ("pq_scene"), and,
-  to separate label errors from depth errors, from ground-truth test depth
-  ("pq_scene_gt_test_depth"); rendering the test views is scoring, not counted in "seconds".
+  the training views used + fusion + stuff + things. Test views are scored at ``score_scale`` of
+  the capture size (default 1: the test images' own resolution, as Panoptic Lifting scores; a
+  smaller scale resizes the ground-truth masks, nearest, and shrinks thin parts such as a lamp's
+  pole below a pixel) with masks from RENDERED test depth ("pq_scene"), and, to separate label
+  errors from depth errors, from ground-truth test depth ("pq_scene_gt_test_depth"); rendering
+  the test views is scoring, not counted in "seconds". The test views are rendered once and
+  shared by every sweep row.
 
 A small speed-vs-error table ("sweep") varies the TSDF voxel size and the number of views (gt),
 or the render scale and number of views (nerf; rendered views are cached and each row's
@@ -37,6 +40,7 @@ from pathlib import Path
 DEFAULT_SIZE = (320, 240)
 NERF_SCALE, NERF_VIEWS = 0.4, 12         # the default after-training setting (<= 60 s, measured)
 NERF_SWEEP = ((0.25, 8), (0.25, 16), (0.4, 8), (0.4, 16))
+SCORE_SCALE = 1.0                       # test views are scored at their own resolution
 GT_SWEEP = ((0.05, None), (0.03, None), (0.02, None), (None, 8), (None, 16))
 
 
@@ -136,25 +140,30 @@ def evaluate_nerf(scene_dir: Path, views: _TimedNerfViews, n_views: int, test_vi
             "views_used": len(src.indices), "render_scale": views.src.scale, "segments": _segments(scene)}
 
 
-def _nerf_test_views(scene_dir: Path, views: _TimedNerfViews):
-    """(rendered test views, resized ground truth, ground-truth-depth test views) at the render scale."""
+def _nerf_test_views(scene_dir: Path, model_src, score_scale: float = SCORE_SCALE):
+    """(rendered test views, ground truth, ground-truth-depth test views) at ``score_scale`` of the
+    capture size, rendered by the field of ``model_src`` (a NerfDepthSource)."""
     import cv2
 
     from cloudstudio.segmentation.fusion import SyntheticDepthSource
+    from cloudstudio.segmentation.nerf_source import NerfDepthSource
 
     test = SyntheticDepthSource(scene_dir, "test")
+    src = NerfDepthSource((model_src.model, model_src.scene), scale=score_scale, views=test.indices)
     rendered, gts, gt_depth = [], [], []
     for i, (_, depth, _, c2w) in zip(test.indices, test.views()):
-        _, z, intr, _ = views.src.render(i)
+        _, z, intr, _ = src.render(i)
         size = (intr.width, intr.height)
+        same = depth.shape[::-1] == size
         rendered.append((z, intr, c2w))
-        gt_depth.append((cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST), intr, c2w))
-        gts.append(tuple(cv2.resize(m, size, interpolation=cv2.INTER_NEAREST) for m in test.ground_truth(i)))
+        gt_depth.append((depth if same else cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST), intr, c2w))
+        gts.append(tuple(m if same else cv2.resize(m, size, interpolation=cv2.INTER_NEAREST)
+                         for m in test.ground_truth(i)))
     return rendered, gts, gt_depth
 
 
 def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bool = True, log=print,
-             scale: float = NERF_SCALE) -> dict:
+             scale: float = NERF_SCALE, score_scale: float = SCORE_SCALE) -> dict:
     from cloudstudio.io.synthetic import write_scene
 
     scene_dir = work / name
@@ -164,15 +173,16 @@ def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bo
     by_scale = {s: _TimedNerfViews(scene_dir, s) for s in {scale} | ({r[0] for r in NERF_SWEEP} if sweep else set())}
     main_views = by_scale[scale]
     t = time.perf_counter()
-    tests = _nerf_test_views(scene_dir, main_views)
-    log(f"rendered {len(tests[0])} test views in {time.perf_counter() - t:.1f} s")
-    rec = {"scene": name, "depth_source": "nerf", "train": train,
+    tests = _nerf_test_views(scene_dir, main_views.src, score_scale)
+    log(f"rendered {len(tests[0])} test views at {score_scale:g} of the capture size in "
+        f"{time.perf_counter() - t:.1f} s (scoring, not counted)")
+    rec = {"scene": name, "depth_source": "nerf", "train": train, "score_scale": score_scale,
            **evaluate_nerf(scene_dir, main_views, NERF_VIEWS, *tests)}
     if sweep:
         rows = []
         for s, n in NERF_SWEEP:
             v = by_scale[s]
-            r = evaluate_nerf(scene_dir, v, n, *(tests if s == scale else _nerf_test_views(scene_dir, v)))
+            r = evaluate_nerf(scene_dir, v, n, *tests)
             rows.append({"render_scale": s, "views_used": r["views_used"], "voxel": r["voxel"],
                          "pq_scene": r["pq_scene"], "pq_scene_gt_test_depth": r["pq_scene_gt_test_depth"],
                          "miou_stuff": r["miou_stuff"], "seconds": r["seconds"]})
@@ -230,7 +240,8 @@ def main(args) -> int:
             torch.set_num_threads(min(2, torch.get_num_threads()))  # a shared 2-core machine
             rec = run_nerf(args.scene, work, args.minutes, sweep=not getattr(args, "no_sweep", False),
                            log=lambda m: print(m, file=sys.stderr, flush=True),
-                           scale=getattr(args, "scale", None) or NERF_SCALE)
+                           scale=getattr(args, "scale", None) or NERF_SCALE,
+                           score_scale=getattr(args, "score_scale", None) or SCORE_SCALE)
         else:
             rec = run(args.scene, work, sweep=not getattr(args, "no_sweep", False))
     finally:

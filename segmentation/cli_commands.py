@@ -48,6 +48,9 @@ def add_bench_parser(bsub) -> None:
                    help="--source nerf: training budget in minutes (cpu-fast; a model in --work is resumed)")
     b.add_argument("--scale", type=float, default=None,
                    help="--source nerf: render at this fraction of the capture size (default: the bench's)")
+    b.add_argument("--score-scale", type=float, default=None,
+                   help="--source nerf: score the test views at this fraction of the capture size "
+                        "(default 1: their own resolution)")
     b.add_argument("--no-sweep", action="store_true", help="skip the speed-vs-error table")
     b.set_defaults(func=cmd_bench_panoptic)
 
