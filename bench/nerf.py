@@ -22,7 +22,8 @@ Measures:
   budget and at the end; train seconds are step time only (evaluation is not counted).
   ``curve_steps``: the same points as [step, seconds, psnr]; ``curve_cpu``: [[CPU seconds of the
   steps (all threads of this process), psnr], ...], the steadier clock on a shared machine.
-- ``test_psnr`` / ``test_ssim``: means over every held-out image rendered in full at the end.
+- ``test_psnr`` / ``test_ssim``: means over every held-out image rendered in full at the end
+  (the first ``--max-test-views`` only, when given: "views"."test_scored" says how many).
 - ``at_minutes`` (with ``--report-at 5,15``): the same full held-out evaluation when the train
   seconds first pass each mark, [{"minutes", "step", "train_seconds", "test_psnr", "test_ssim"}, ...];
   its rendering time is not counted in train seconds (like the curve's).
@@ -76,6 +77,9 @@ def add_parser(bench_subparsers) -> None:
     p.add_argument("--preset", choices=PRESETS, default="cpu-fast")
     p.add_argument("--minutes", type=float, default=5.0, help="training-time budget in minutes (default 5)")
     p.add_argument("--max-steps", type=int, default=None, help="also stop after this many steps")
+    p.add_argument("--max-test-views", type=int, default=None, metavar="N",
+                   help="score only the first N held-out views in full (a memory probe at full resolution; "
+                        "default: all)")
     p.add_argument("--report-at", default=None, metavar="MINUTES",
                    help="also evaluate every held-out view in full at these training minutes, e.g. 5,15 "
                         "(JSON 'at_minutes'; one 30-minute run then reports 5, 15 and 30 minutes)")
@@ -217,7 +221,8 @@ def _train_with_curve(trainer, dt: float, dn: float, at_steps: set[int], report_
 def train_ours(preset: str, train, held, minutes: float | None, max_steps: int | None, device: str,
                image_scale: float, eval_rays: int | None = None, at_steps: set[int] | None = None,
                schedule: bool = True, report_at: list[float] | None = None,
-               at_minutes: list[dict] | None = None) -> tuple[object, object, list[list[float]], float]:
+               at_minutes: list[dict] | None = None,
+               max_views: int | None = None) -> tuple[object, object, list[list[float]], float]:
     """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds).
     Each mark of ``report_at`` (minutes) appends a full held-out evaluation to ``at_minutes``."""
     from cloudstudio.nerf.evaluate import evaluate_views
@@ -234,7 +239,7 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
     dn = max(1, math.ceil(max_steps / CURVE_POINTS)) if (schedule and max_steps is not None) else math.inf
 
     def report(minutes: float) -> None:
-        scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk)
+        scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk, max_views=max_views)
         at_minutes.append({"minutes": minutes, "step": trainer.step_count,
                            "train_seconds": round(trainer.train_seconds, 3),
                            "test_psnr": scores.mean_psnr, "test_ssim": scores.mean_ssim, "load": _loadavg()})
@@ -308,12 +313,16 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
                                                    dict(scene_overrides or {}))
     train, held = build_datasets(scene, train_idx, test_idx, scale)
     report_at = parse_report_at(getattr(args, "report_at", None))
+    if getattr(args, "max_test_views", None) is not None and args.max_test_views < 1:
+        raise InputError(f"--max-test-views {args.max_test_views}: at least one view must be scored.",
+                         "Pass a positive number, or leave it out to score every held-out view.")
     at_minutes: list[dict] = []
     load_before = _loadavg()
     trainer, summary, points, warm = train_ours(args.preset, train, held, args.minutes, args.max_steps,
                                                 args.device, scale, eval_rays, report_at=report_at,
-                                                at_minutes=at_minutes)
-    scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk)
+                                                at_minutes=at_minutes, max_views=getattr(args, "max_test_views", None))
+    max_views = getattr(args, "max_test_views", None)
+    scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk, max_views=max_views)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     intr = held.intrinsics[0]
     result = {"scene": args.scene, "preset": args.preset, "test_psnr": scores.mean_psnr,
@@ -321,7 +330,8 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
               "rays_per_s": round(_rays_per_s(trainer), 1), "curve": [[s, p] for _, s, p, _ in points],
               "curve_cpu": [[c, p] for _, _, p, c in points], "train_cpu_seconds": round(sum(trainer.step_cpu_seconds), 3),
               "curve_steps": [[n, s, p] for n, s, p, _ in points], "stop_reason": summary.reason.value, "device": str(trainer.device),
-              "views": {"train": len(train_idx), "test": len(test_idx)}, "resolution": [intr.width, intr.height],
+              "views": {"train": len(train_idx), "test": len(test_idx),
+                        "test_scored": len(scores.psnr)}, "resolution": [intr.width, intr.height],
               "image_scale": scale, "split": split, "warmup_seconds": warm,
               "warmup": "Trainer.warm_up() before timing (one untimed forward/backward: JIT load, allocator)",
               "peak_rss_mb": round(rss, 1), "torch_threads": _torch_threads(),

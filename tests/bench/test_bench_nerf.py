@@ -50,7 +50,7 @@ def test_bench_nerf_tiny_scene(tmp_path) -> None:
     # the warm-up step ran on a throwaway trainer: exactly 12 counted steps
     assert doc["iterations"] == 12 and doc["stop_reason"] == "max_steps"
     assert isinstance(doc["warmup_seconds"], float) and doc["warmup_seconds"] > 0
-    assert doc["views"] == {"train": 8, "test": 2} and doc["resolution"] == [48, 36] and doc["image_scale"] == 1.0
+    assert doc["views"] == {"train": 8, "test": 2, "test_scored": 2} and doc["resolution"] == [48, 36] and doc["image_scale"] == 1.0
     secs = [s for s, _ in doc["curve"]]
     # 12 steps, 20 points wanted -> every ceil(12 / 20) = 1 step: 12 points, the last at step 12
     assert len(secs) == 12 and [n for n, _, _ in doc["curve_steps"]] == list(range(1, 13))
