@@ -6,12 +6,21 @@ on the CPU (cpu-fast, ``--minutes``, images resized by ``--image-scale``; an exi
 resumed up to that budget), then segmented from rendered depth with the object-centred method
 (segmentation.object_centric: sizes relative to the capture, whose scale is unknown).
 
-There is no ground truth, so what is reported is what can be measured: the number of segments
-and instances, the main object's mask area fraction in the central view (the training camera
-whose optical axis passes nearest the focus point) and in a second view, its bounding box in
-capture units and in capture radii, and the segmentation time after training. Masks of the two
-views are written as PNGs (rendered colour | panoptic colours | main object highlighted) to
-bench/results/panoptic-real-<name>-view<i>.png (gitignored), figures to
+Rendered views (rgb, ray depth, accumulation of ``n_views`` training cameras at about
+RENDER_PIXELS pixels) are cached in ``--work``/<name>/renders-<step>-<n>v-<W>x<H>.npz, keyed by
+the model's training step, so segmentation can be rerun without rendering again.
+
+There is no ground truth, so what is reported is what can be measured, per shown view (the
+central view: the training camera whose optical axis passes nearest the focus point; and one
+half-way round the list of views): the main object's mask area fraction, the fraction of pixels
+labelled (of all, and of those the field puts within the fused depth range), the number of instances seen,
+and the agreement of the main object's mask (from the 3D labels) with an independent 2D
+foreground estimate, OpenCV GrabCut seeded with the rectangle of the projected main object
+(IoU, and the fraction of GrabCut's foreground labelled main: coverage). Per capture: segments,
+instances, the main object's bounding box in capture units and in capture radii (in the
+support's frame, up = support normal), and the seconds after training (render + segmentation).
+Masks of the two views are written as PNGs (rendered colour | panoptic colours | main object
+highlighted) to bench/results/panoptic-real-<name>-view<i>.png (gitignored), figures to
 bench/results/panoptic-real-<name>.json.
 """
 
@@ -22,8 +31,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 CAPTURES = {"cup": "cup/sparse/0", "beer": "beer/sparse/0", "figurine": "figurine"}
 RENDER_PIXELS = 160 * 120  # rendered views are resized to about this many pixels (speed)
+N_VIEWS = 16               # training cameras rendered and fused
 
 
 def data_root() -> Path:
@@ -60,60 +72,220 @@ def _train(project: Path, minutes: float, image_scale: float, log) -> dict:
             "image_scale": cfg.image_scale, "preset": cfg.preset}
 
 
-def _overlay(scene, view, main_id: int):
-    """(H, 3W, 3) uint8: rendered rgb | segment colours | main object highlighted."""
-    import numpy as np
+# ---------------------------------------------------------------- rendered views (cached)
+def render_cached(project: Path, step: int, n_views: int = N_VIEWS, pixels: int = RENDER_PIXELS,
+                  log=print) -> dict:
+    """Render (or load) ``n_views`` evenly spaced training cameras of the trained ``project``.
 
-    rgb, depth, intr, c2w = view
-    seg = scene.field.segment_map(depth, intr, c2w)
+    -> {"indices" (V,) int, "rgb" (V,H,W,3) uint8, "distance" (V,H,W) float32 median ray
+    distance (capture units), "accumulation" (V,H,W) float32, "c2w" (V,4,4), "intrinsics"
+    [Intrinsics] (scaled, distortion-free), "scale" float (of the full-size camera), "seconds"
+    float (render time when rendered)}.
+    Views of a portrait capture are H > W; all views share one camera size (one capture).
+    """
+    from cloudstudio.segmentation.nerf_source import NerfDepthSource
+
+    src = NerfDepthSource(project, max_views=n_views, scale=1.0)
+    intr0 = src.scene.intrinsics[src.indices[0]]
+    src.scale = min(1.0, float(np.sqrt(pixels / (intr0.width * intr0.height))))
+    intrs = [src.intrinsics(i) for i in src.indices]
+    path = project / f"renders-{step}-{len(src.indices)}v-{intrs[0].width}x{intrs[0].height}.npz"
+    data = {"indices": np.asarray(src.indices), "c2w": src.c2w[src.indices], "intrinsics": intrs,
+            "scale": src.scale}
+    if path.is_file():
+        with np.load(path) as z:
+            data.update(rgb=z["rgb"], distance=z["distance"], accumulation=z["accumulation"],
+                        seconds=float(z["seconds"]))
+        log(f"rendered views: {path} (cached)")
+        return data
+    from cloudstudio.nerf.render_api import render_view
+
+    t0 = time.perf_counter()
+    outs = [render_view(src.model, intr, src.c2w[i]) for i, intr in zip(src.indices, intrs)]
+    data.update(rgb=np.stack([(np.clip(o.rgb, 0, 1) * 255 + 0.5).astype(np.uint8) for o in outs]),
+                distance=np.stack([o.depth for o in outs]).astype(np.float32),
+                accumulation=np.stack([o.accumulation for o in outs]).astype(np.float32),
+                seconds=time.perf_counter() - t0)
+    np.savez_compressed(path, **{k: data[k] for k in ("rgb", "distance", "accumulation", "seconds")})
+    log(f"rendered {len(outs)} views in {data['seconds']:.1f} s -> {path}")
+    return data
+
+
+class CachedViews:
+    """A DepthSource over ``render_cached`` data: z-depth, 0 where the accumulated opacity is
+    below ``min_accumulation`` (the field saw nothing there; same rule as NerfDepthSource).
+
+    ``median_px`` (odd, 0 = off): the z-depth is replaced by its ``median_px`` x ``median_px``
+    median. A briefly trained field's median depth is speckled on plain surfaces (a white wall,
+    a blurry table top: single pixels metres off); the median keeps edges where a box filter
+    would smear them, and the same filtered depth is fused and looked up, so the shown masks
+    are the fused labels' own.
+    """
+
+    def __init__(self, data: dict, min_accumulation: float = 0.5, median_px: int = 5) -> None:
+        if median_px and median_px % 2 == 0:
+            raise ValueError(f"median_px must be odd or 0, got {median_px}")
+        self.data, self.min_accumulation, self.median_px = data, float(min_accumulation), int(median_px)
+        self.indices = [int(i) for i in data["indices"]]
+
+    def view(self, i: int):
+        """(rgb (H,W,3) uint8, z-depth (H,W) float32, Intrinsics, c2w (4,4)) of camera ``i``."""
+        import cv2
+
+        from cloudstudio.segmentation.nerf_source import ray_to_z_depth
+
+        k = self.indices.index(i)
+        intr = self.data["intrinsics"][k]
+        z = ray_to_z_depth(self.data["distance"][k], intr)
+        bad = ~np.isfinite(z) | (z <= 0) | (self.data["accumulation"][k] < self.min_accumulation)
+        z[bad] = 0.0
+        if self.median_px > 1:  # OpenCV's float median supports 3 and 5 only
+            z = cv2.medianBlur(np.ascontiguousarray(z, np.float32), min(self.median_px, 5))
+            z[bad] = 0.0
+        return self.data["rgb"][k], z, intr, self.data["c2w"][k]
+
+    def views(self):
+        for i in self.indices:
+            yield self.view(i)
+
+
+# ---------------------------------------------------------------- figures of one view
+def _overlay(scene, view, seg: np.ndarray, main_id: int) -> np.ndarray:
+    """(H, 3W, 3) uint8: rendered rgb | segment colours | main object highlighted."""
+    rgb = view[0]
     pal = np.zeros((max(scene.segments, default=0) + 1, 3), np.uint8)
     for s in scene.segments.values():
         pal[s.id] = s.colour
     colours = pal[np.clip(seg, 0, len(pal) - 1)]
     hl = rgb.copy()
     hl[seg == main_id] = (0.4 * hl[seg == main_id] + 0.6 * np.array([255, 40, 40])).astype(np.uint8)
-    return np.hstack([rgb, colours, hl]), seg
+    return np.hstack([rgb, colours, hl])
 
 
-def run(name: str, work: Path, minutes: float, image_scale: float, n_views: int = 12, log=print) -> dict:
+def project_rect(points: np.ndarray, intr, c2w: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x, y, w, h) pixel rectangle of world ``points`` (K,3) in front of the camera, clipped to
+    the image; None when fewer than 10 of them project into it."""
+    cam = (np.asarray(points, float) - c2w[:3, 3]) @ c2w[:3, :3]
+    cam = cam[cam[:, 2] > 1e-9]
+    u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
+    v = intr.fy * cam[:, 1] / cam[:, 2] + intr.cy
+    inside = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    if inside.sum() < 10:
+        return None
+    x0, x1 = int(np.floor(u[inside].min())), int(np.ceil(u[inside].max()))
+    y0, y1 = int(np.floor(v[inside].min())), int(np.ceil(v[inside].max()))
+    return x0, y0, max(1, x1 - x0), max(1, y1 - y0)
+
+
+def grabcut_foreground(rgb: np.ndarray, rect: tuple[int, int, int, int], margin: float = 0.1,
+                       iterations: int = 5) -> np.ndarray | None:
+    """(H,W) bool foreground of OpenCV GrabCut seeded with ``rect`` grown by ``margin`` of its
+    size on every side; None when the grown rectangle covers the whole image (no background
+    sample) or GrabCut fails."""
     import cv2
-    import numpy as np
 
-    from cloudstudio.segmentation.nerf_source import NerfDepthSource
-    from cloudstudio.segmentation.object_centric import focus_point, segment_object_centric
+    h, w = rgb.shape[:2]
+    x, y, rw, rh = rect
+    mx, my = int(round(margin * rw)), int(round(margin * rh))
+    x0, y0 = max(0, x - mx), max(0, y - my)
+    x1, y1 = min(w, x + rw + mx), min(h, y + rh + my)
+    if x0 == 0 and y0 == 0 and x1 == w and y1 == h:
+        return None
+    mask = np.zeros((h, w), np.uint8)
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(np.ascontiguousarray(rgb[..., ::-1]), mask, (x0, y0, x1 - x0, y1 - y0), bgd, fgd,
+                    iterations, cv2.GC_INIT_WITH_RECT)
+    except cv2.error:
+        return None
+    return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+
+
+def view_figures(scene, view, seg: np.ndarray, main_id: int | None, depth_max: float) -> dict:
+    """Measured figures of one view's segment map ``seg`` (H,W) (see the module docstring);
+    ``depth_max``: the fusion's depth limit (capture units): pixels the field puts farther are
+    background, never labelled (``near_fraction``: the pixels within it)."""
+    hit = (view[1] > 0) & (view[1] <= depth_max)
+    ids = np.unique(seg[seg > 0])
+    rec = {"main_area_fraction": float(np.mean(seg == main_id)) if main_id else 0.0,
+           "labelled_fraction": float(np.mean(seg > 0)), "near_fraction": float(np.mean(hit)),
+           "labelled_of_near": float(np.mean(seg[hit] > 0)) if hit.any() else 0.0,
+           "instances_seen": int(sum(scene.segments[int(i)].thing for i in ids if int(i) in scene.segments)),
+           "grabcut_iou": None, "grabcut_coverage": None}
+    if main_id:
+        rect = project_rect(scene.points(main_id), view[2], view[3])
+        fg = grabcut_foreground(view[0], rect) if rect is not None else None
+        if fg is not None and fg.any():
+            main = seg == main_id
+            rec["grabcut_iou"] = float((main & fg).sum() / (main | fg).sum())
+            rec["grabcut_coverage"] = float((main & fg).sum() / fg.sum())
+    return rec
+
+
+def main_box(scene, main_id: int, radius: float) -> dict:
+    """The main object's box in the support's frame (up = support normal): sizes (across,
+    across, height) in capture units and in capture radii, and its point count."""
+    from cloudstudio.segmentation.things import _frame
+
+    local = scene.points(main_id) @ _frame(scene.up).T
+    size = local.max(0) - local.min(0)
+    # across the support: the extent along the two horizontal axes is frame-dependent, so give
+    # the smallest box over rotations about up, sampled every 5 degrees
+    best = None
+    for a in np.radians(np.arange(0, 90, 5)):
+        r = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        xy = local[:, :2] @ r.T
+        ext = xy.max(0) - xy.min(0)
+        if best is None or ext.prod() < best.prod():
+            best = ext
+    size = np.array([*sorted(best, reverse=True), size[2]])
+    return {"main_bbox_size": size.tolist(), "main_bbox_size_radii": (size / radius).tolist(),
+            "main_points": int(len(local))}
+
+
+def central_and_second(c2w: np.ndarray, indices: list[int]) -> tuple[int, int]:
+    """The camera whose optical axis passes nearest the focus point, and the one half-way round
+    the list of views from it."""
+    from cloudstudio.segmentation.object_centric import focus_point
+
+    focus = focus_point(c2w)
+    axis = [np.linalg.norm(np.cross(m[:3, 2], focus - m[:3, 3])) for m in c2w]
+    k = int(np.argmin(axis))
+    return indices[k], indices[(k + len(indices) // 2) % len(indices)]
+
+
+# ---------------------------------------------------------------- one capture
+def run(name: str, work: Path, minutes: float, image_scale: float, n_views: int = N_VIEWS, log=print) -> dict:
+    import cv2
+
+    from cloudstudio.segmentation.object_centric import segment_object_centric
 
     project = prepare(name, work)
     train = _train(project, minutes, image_scale, log)
+    data = render_cached(project, train["steps"], n_views, log=log)
+    src = CachedViews(data)
     t0 = time.perf_counter()
-    src = NerfDepthSource(project, max_views=n_views, scale=1.0)
-    intr0 = src.scene.intrinsics[src.indices[0]]
-    src.scale = min(1.0, float(np.sqrt(RENDER_PIXELS / (intr0.width * intr0.height))))
-    scene, stages = segment_object_centric(src, src.c2w[src.indices])
-    seconds = time.perf_counter() - t0
+    scene, stages = segment_object_centric(src, data["c2w"])
+    seg_seconds = time.perf_counter() - t0
     scene.save(project)
     main = next((s for s in scene.segments.values() if s.name == "main_object"), None)
-    focus = focus_point(src.c2w[src.indices])
-    axis_dist = [np.linalg.norm(np.cross(src.c2w[i][:3, 2], focus - src.c2w[i][:3, 3])) for i in src.indices]
-    central = src.indices[int(np.argmin(axis_dist))]
-    second = src.indices[(src.indices.index(central) + len(src.indices) // 2) % len(src.indices)]
-    rec = {"capture": name, "train": train, "seconds": seconds, "stages": stages, "views_used": len(src.indices),
-           "render_scale": src.scale, "segments": [{"id": s.id, "class": s.cls, "name": s.name}
-                                                   for s in scene.segments.values()],
-           "instances": len(scene.things()), "views": {}}
+    central, second = central_and_second(data["c2w"], src.indices)
+    rec = {"capture": name, "train": train, "seconds": data["seconds"] + seg_seconds,
+           "render_seconds": data["seconds"], "segment_seconds": seg_seconds, "stages": stages,
+           "views_used": len(src.indices), "render_size": [data["intrinsics"][0].width, data["intrinsics"][0].height],
+           "render_scale": data["scale"],
+           "segments": [{"id": s.id, "class": s.cls, "name": s.name} for s in scene.segments.values()],
+           "instances": len(scene.things()), "views": {}, "central_view": central}
     out_dir = Path(__file__).resolve().parent / "results"
     for i in (central, second):
-        img, seg = _overlay(scene, src.render(i) if i not in src._cache else src._cache[i],
-                            main.id if main else -1)
+        view = src.view(i)
+        seg = scene.field.segment_map(view[1], view[2], view[3])
         png = out_dir / f"panoptic-real-{name}-view{i}.png"
-        cv2.imwrite(str(png), img[..., ::-1])
-        rec["views"][str(i)] = {"png": png.name, "main_area_fraction": float(np.mean(seg == main.id)) if main else 0.0,
-                                "labelled_fraction": float(np.mean(seg > 0))}
-    rec["central_view"] = central
+        cv2.imwrite(str(png), _overlay(scene, view, seg, main.id if main else -1)[..., ::-1])
+        rec["views"][str(i)] = {"png": png.name, **view_figures(scene, view, seg, main.id if main else None,
+                                                                stages["depth_max"])}
     if main is not None:
-        box = scene.bbox(main.id)
-        rec["main_bbox_size"] = (box[1] - box[0]).tolist()
-        rec["main_bbox_size_radii"] = ((box[1] - box[0]) / stages["radius"]).tolist()
-        rec["main_points"] = int(len(scene.points(main.id)))
+        rec.update(main_box(scene, main.id, stages["radius"]))
     return rec
 
 
@@ -129,8 +301,8 @@ def main(args) -> int:
         rec["loadavg"] = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").is_file() else []
         v = rec["views"][str(rec["central_view"])]
         print(f"{name}: {rec['instances']} instances, {len(rec['segments'])} segments; main object "
-              f"{v['main_area_fraction']:.1%} of the central view, bbox {rec.get('main_bbox_size')} "
-              f"capture units ({rec.get('main_bbox_size_radii')} radii); {rec['seconds']:.1f} s after training "
+              f"{v['main_area_fraction']:.1%} of the central view (GrabCut IoU {v['grabcut_iou']}), "
+              f"bbox {rec.get('main_bbox_size_radii')} radii; {rec['seconds']:.1f} s after training "
               f"(PSNR {rec['train']['eval_psnr']})")
         path = Path(__file__).resolve().parent / "results" / f"panoptic-real-{name}.json"
         path.write_text(json.dumps(rec, indent=2, default=float) + "\n")

@@ -3,16 +3,26 @@ what it stands on, in capture units of unknown scale.
 
 The room pipeline (segmentation.pipeline) measures in metres (a floor 1 m under the eyes, 0.6 m^2
 walls, 0.3 m objects on tables); a COLMAP or transforms.json capture has an arbitrary scale, so
-here every size is relative to the capture itself:
+here every size is relative to the capture itself (ObjectCentricConfig, in capture radii):
 - the focus point is the point nearest to every camera's optical axis (least squares); the
   capture radius is the median camera-to-focus distance. Depth beyond ``depth_max_radii`` radii
   is background and is not fused; the voxel is ``voxel_radii`` radii;
-- the support (a table or the floor) is the RANSAC plane nearest below the focus point, on the
-  cameras' side, preferring planes within ``angle_deg`` of the cameras' up (io.dataset.estimate_up),
-  which is only a hint: the support's normal becomes up;
-- what lies more than ``lift_voxels`` voxels above the support is cut into 26-connected voxel
-  components; the main object is the component nearest the focus point, the others are objects
-  too (tiny ones, under ``min_voxels``, are dropped); other large planes are walls.
+- the support (a table or the floor) is found by RANSAC among the points within
+  ``support_reach_radii`` of the focus, with an inlier distance of ``plane_tol_radii`` (rendered
+  depth of a briefly trained field is noisy, a voxel is too tight): the plane nearest below the
+  focus point, on the cameras' side, preferring planes within ``angle_deg`` of the cameras' up
+  (io.dataset.estimate_up), which is only a hint: the support's normal becomes up. Every fused
+  point within the inlier distance of that plane is support;
+- other large planes of the rest of the cloud are stuff: walls (vertical), a floor below the
+  support, a ceiling above the cameras (a level plane between the support and the cameras is a
+  table top: a thing);
+- what lies more than ``lift_radii`` above the support is cut into components of
+  ``link_voxels``-sized cells (26-connected, so gaps of noisy depth up to about that many voxels
+  are bridged). The main object is the component with the most points near the vertical line
+  through the focus point (within ``core_radii``); components inside its footprint (fragments
+  of it, such as a handle or a noisy rim) join it; the others are objects too unless they are
+  tiny (fewer than ``min_voxels`` cells, or under ``min_object_fraction`` of the main object's
+  points): those stay unlabelled.
 
 Output: a PanopticScene (segment 1 "support", stuff class floor; then "main_object" and the
 other things, class object) whose label field answers any view like the room pipeline's does.
@@ -21,25 +31,35 @@ other things, class object) whose label field answers any view like the room pip
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from cloudstudio.segmentation.fusion import DepthSource, FusionConfig, fuse
+from cloudstudio.segmentation.fusion import DepthSource, FusionConfig, SurfaceCloud, fuse
 from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import PanopticScene, Segment, colour_for
-from cloudstudio.segmentation.stuff import FLOOR, WALL, StuffConfig, _ransac_planes
-from cloudstudio.segmentation.things import OBJECT, _components
+from cloudstudio.segmentation.stuff import CEILING, FLOOR, WALL, StuffConfig, _ransac_planes
+from cloudstudio.segmentation.things import OBJECT, _components, _frame
 
 
 @dataclass(frozen=True)
 class ObjectCentricConfig:
+    """Lengths in capture radii (median camera-to-focus distance), areas in radii squared."""
+
     voxel_radii: float = 1 / 150
     depth_max_radii: float = 2.5
-    angle_deg: float = 25.0
-    lift_voxels: float = 2.0
-    min_voxels: int = 50
-    stuff: StuffConfig = field(default_factory=lambda: StuffConfig(min_plane_m2=0.0, max_planes=6))
+    angle_deg: float = 35.0             # a level plane is within this of the up hint
+    plane_tol_radii: float = 0.012       # RANSAC inlier distance
+    support_reach_radii: float = 1.0     # the support is searched among points this near the focus
+    min_plane_radii2: float = 0.05       # smallest support plane
+    min_stuff_radii2: float = 0.5        # smallest wall / floor / ceiling plane
+    lift_radii: float = 0.02             # object points lie higher than this over the support
+    link_voxels: float = 3.0             # component cell size, in voxels
+    core_radii: float = 0.25             # the main object has most points this near the focus line
+    footprint_margin: float = 0.15       # a component within its footprint grown by this joins it
+    min_object_fraction: float = 0.03    # of the main object's points; smaller things are dropped
+    min_voxels: int = 50                 # cells of voxel size; smaller things are dropped
+    max_planes: int = 6
 
 
 def focus_point(c2w: np.ndarray) -> np.ndarray:
@@ -54,76 +74,197 @@ def focus_point(c2w: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
+def capture_frame(c2w: np.ndarray, depth_hint: float | None = None) -> tuple[np.ndarray, float]:
+    """(focus point (3,), capture radius: median camera-to-focus distance) of cameras (V,4,4).
+    Where the optical axes are (nearly) parallel (one camera, or a straight dolly) there is no
+    such point: the focus is then ``depth_hint`` (capture units, default 1) ahead of the mean
+    camera along the mean axis."""
+    c2w = np.asarray(c2w, float).reshape(-1, 4, 4)
+    axes = c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=1, keepdims=True)
+    if _converging(c2w):
+        focus = focus_point(c2w)
+    else:
+        mean_axis = axes.mean(0) / np.linalg.norm(axes.mean(0))
+        focus = c2w[:, :3, 3].mean(0) + (depth_hint or 1.0) * mean_axis
+    radius = float(np.median(np.linalg.norm(c2w[:, :3, 3] - focus, axis=1)))
+    return focus, radius if radius > 1e-9 else float(depth_hint or 1.0)
+
+
+def _converging(c2w: np.ndarray) -> bool:
+    """Whether the optical axes of cameras (V,4,4) are at least a few degrees apart."""
+    axes = c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=1, keepdims=True)
+    return len(axes) > 1 and float(np.linalg.svd(axes - axes.mean(0), compute_uv=False)[0]) > 0.05
+
+
+def _median_depth(source: DepthSource) -> float | None:
+    """Median positive depth over the source's views (capture units), or None."""
+    d = [v[1][v[1] > 0] for v in source.views()]
+    d = np.concatenate([x for x in d if len(x)] or [np.zeros(0)])
+    return float(np.median(d)) if len(d) else None
+
+
 def segment_object_centric(source: DepthSource, c2w: np.ndarray,
                            config: ObjectCentricConfig = ObjectCentricConfig()
                            ) -> tuple[PanopticScene, dict[str, float]]:
-    """-> (PanopticScene, {stage: seconds}); see the module docstring."""
-    from cloudstudio.io.dataset import estimate_up
-
+    """Fuse ``source``'s views and label them -> (PanopticScene, {"fusion", "segment": seconds,
+    "voxel", "radius", "depth_max": capture units, "points": fused points}); see the module docstring.
+    ``c2w`` (V,4,4): the cameras of the capture (for the focus point and up)."""
     t0 = time.perf_counter()
-    c2w = np.asarray(c2w, float).reshape(-1, 4, 4)
-    focus = focus_point(c2w)
-    radius = float(np.median(np.linalg.norm(c2w[:, :3, 3] - focus, axis=1)))
+    focus, radius = capture_frame(c2w)
+    if not _converging(c2w):
+        focus, radius = capture_frame(c2w, _median_depth(source))
     voxel = radius * config.voxel_radii
     cloud = fuse(source, FusionConfig(voxel=voxel, depth_max=config.depth_max_radii * radius))
     t1 = time.perf_counter()
-    up = estimate_up(c2w)
+    scene = segment_cloud(cloud, c2w, config)
+    return scene, {"fusion": t1 - t0, "segment": time.perf_counter() - t1, "voxel": voxel, "radius": radius,
+                   "depth_max": config.depth_max_radii * radius, "points": float(len(cloud))}
+
+
+def segment_cloud(cloud: SurfaceCloud, c2w: np.ndarray,
+                  config: ObjectCentricConfig = ObjectCentricConfig()) -> PanopticScene:
+    """Label a fused surface ``cloud`` of an object-centred capture with cameras ``c2w`` (V,4,4)
+    (see the module docstring); the label field's voxel is ``cloud.voxel``."""
+    c2w = np.asarray(c2w, float).reshape(-1, 4, 4)
+    focus, radius = capture_frame(c2w, None if _converging(c2w) else cloud.voxel / config.voxel_radii)
     seg = np.zeros(len(cloud), np.int32)
     segments: list[Segment] = []
-    planes = _ransac_planes(cloud, config.stuff) if len(cloud) else []
-    support = _support(planes, c2w[:, :3, 3], focus, up, config.angle_deg)
-    above = np.ones(len(cloud), bool)
+    up, height = up_hint(c2w, focus), None
+    support = find_support(cloud, c2w[:, :3, 3], focus, radius, up, config) if len(cloud) else None
     if support is not None:
-        n, d, inl = support
+        n, d = support
+        up, height = n, cloud.points @ n + d
+        seg[np.abs(height) <= config.plane_tol_radii * radius] = 1
         segments.append(Segment(1, FLOOR, "support", colour_for(1)))
-        seg[inl] = 1
-        above = cloud.points @ n + d > config.lift_voxels * voxel
-        up = n
-    for n, d, inl in planes:
-        if support is not None and inl is support[2]:
-            continue
-        if abs(n @ up) < np.sin(np.radians(config.angle_deg)) and len(inl) * voxel ** 2 > 0.5 * radius ** 2:
-            sid = len(segments) + 1
-            free = inl[seg[inl] == 0]
-            seg[free] = sid
-            above[free] = False
-            segments.append(Segment(sid, WALL, f"wall_{sid}", colour_for(sid)))
-    _things(cloud.points, above & (seg == 0), focus, voxel, config.min_voxels, seg, segments)
-    scene = PanopticScene(LabelField(cloud.points, seg, voxel), segments, up)
-    return scene, {"fusion": t1 - t0, "segment": time.perf_counter() - t1, "voxel": voxel, "radius": radius}
+    _other_stuff(cloud, seg, segments, up, radius, height, c2w[:, :3, 3], config)
+    rest = seg == 0
+    if height is not None:
+        rest &= height > config.lift_radii * radius
+    _things(cloud.points, rest, focus, up, radius, cloud.voxel, config, seg, segments)
+    return PanopticScene(LabelField(cloud.points, seg, cloud.voxel), segments, up)
 
 
-def _support(planes, centres: np.ndarray, focus: np.ndarray, up: np.ndarray, angle_deg: float):
-    """(n towards the cameras, d, inliers) of the plane the object stands on, or None: the plane
-    nearest the focus point, among those with the focus on the cameras' side. Planes within
-    ``angle_deg`` of the cameras' up are preferred; the cameras' up is only a hint (a capture
-    whose images are stored rotated has its camera axes 90 degrees off)."""
+def up_hint(c2w: np.ndarray, focus: np.ndarray) -> np.ndarray:
+    """(3,) unit guess of world up. A phone walked round an object moves on a (tilted) ring above
+    it, so the normal of the plane of the camera centres, turned towards the cameras, is up; that
+    holds even where the images are stored rotated and the cameras' own down axes (what
+    io.dataset.estimate_up reads) are 90 degrees off. Where the centres do not span a plane (a
+    line, a few cameras) estimate_up is used, and where the down axes cancel out, the mean
+    direction from the focus to the cameras."""
+    from cloudstudio.io.dataset import estimate_up
+
+    centres = c2w[:, :3, 3]
+    towards = np.mean(centres - focus, axis=0)
+    if len(centres) >= 3:
+        _, sv, vt = np.linalg.svd(centres - centres.mean(0))
+        if sv[1] > 0.25 * sv[0]:
+            return vt[2] if vt[2] @ towards >= 0 else -vt[2]
+    try:
+        return estimate_up(c2w)
+    except ValueError:
+        n = np.linalg.norm(towards)
+        return towards / n if n > 1e-12 else np.array([0.0, 0.0, 1.0])
+
+
+def _sub_cloud(cloud: SurfaceCloud, idx: np.ndarray) -> SurfaceCloud:
+    return SurfaceCloud(cloud.points[idx], cloud.colors[idx], cloud.normals[idx], cloud.voxel)
+
+
+def _planes(cloud: SurfaceCloud, idx: np.ndarray, radius: float, min_area: float, max_planes: int,
+            config: ObjectCentricConfig) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """RANSAC planes among points ``idx`` of ``cloud``: [(unit normal, d, inlier indices into the
+    cloud)], largest first; each plane covers at least ``min_area`` (capture units squared)."""
+    if len(idx) < 3:
+        return []
+    cfg = StuffConfig(inlier_voxels=config.plane_tol_radii * radius / cloud.voxel, min_plane_m2=min_area,
+                      max_planes=max_planes)
+    return [(n, d, idx[inl]) for n, d, inl in _ransac_planes(_sub_cloud(cloud, idx), cfg)]
+
+
+def find_support(cloud: SurfaceCloud, centres: np.ndarray, focus: np.ndarray, radius: float, up: np.ndarray,
+                 config: ObjectCentricConfig = ObjectCentricConfig()) -> tuple[np.ndarray, float] | None:
+    """(unit normal towards the cameras, d) of the plane the object stands on (n . x + d = height
+    over it), or None: among RANSAC planes of the points near the focus, those with the focus and
+    the cameras on the same side; planes within ``angle_deg`` of ``up`` first, then the nearest
+    to the focus. ``centres`` (V,3) camera centres."""
+    near = np.flatnonzero(np.linalg.norm(cloud.points - focus, axis=1) <= config.support_reach_radii * radius)
+    planes = _planes(cloud, near, radius, config.min_plane_radii2 * radius ** 2, 3, config)
     cands = []
-    for n, d, inl in planes:
+    for n, d, _ in planes:
         side = np.sign(np.mean(centres @ n + d)) or 1.0
         n, d = n * side, d * side
         h = float(focus @ n + d)  # height of the focus point over the plane
         if h > 0:
-            level = abs(float(n @ up)) >= np.cos(np.radians(angle_deg))
-            cands.append((not level, h, (n, d, inl)))
+            level = abs(float(n @ up)) >= np.cos(np.radians(config.angle_deg))
+            cands.append((not level, h, (n, d)))
     return min(cands, key=lambda c: c[:2])[2] if cands else None
 
 
-def _things(points: np.ndarray, mask: np.ndarray, focus: np.ndarray, voxel: float, min_voxels: int,
-            seg: np.ndarray, segments: list[Segment]) -> None:
-    """Components of the masked points -> things; the one nearest the focus is the main object."""
+def _other_stuff(cloud: SurfaceCloud, seg: np.ndarray, segments: list[Segment], up: np.ndarray, radius: float,
+                 height: np.ndarray | None, centres: np.ndarray, config: ObjectCentricConfig) -> None:
+    """Large planes among the unlabelled points: walls (within ``angle_deg`` of vertical), a floor
+    below the support, a ceiling above the cameras (``centres`` (V,3)); written into ``seg`` and
+    ``segments``. ``height`` (N,): over the support, or None without one."""
+    free = np.flatnonzero(seg == 0)
+    cam_h = None if height is None else np.median(centres @ up)
+    sin_tol, cos_tol = np.sin(np.radians(config.angle_deg)), np.cos(np.radians(config.angle_deg))
+    for n, d, inl in _planes(cloud, free, radius, config.min_stuff_radii2 * radius ** 2, config.max_planes, config):
+        inl = inl[seg[inl] == 0]
+        if abs(n @ up) < sin_tol:
+            cls, name = WALL, "wall"
+        elif abs(n @ up) >= cos_tol and height is not None and np.median(height[inl]) < -config.lift_radii * radius:
+            cls, name = FLOOR, "floor"
+        elif abs(n @ up) >= cos_tol and cam_h is not None and np.median(cloud.points[inl] @ up) > cam_h:
+            cls, name = CEILING, "ceiling"
+        else:
+            continue  # slanted, or level between the support and the cameras (a table top): a thing
+        sid = len(segments) + 1
+        seg[inl] = sid
+        segments.append(Segment(sid, cls, f"{name}_{sid}", colour_for(sid)))
+
+
+def _things(points: np.ndarray, mask: np.ndarray, focus: np.ndarray, up: np.ndarray, radius: float, voxel: float,
+            config: ObjectCentricConfig, seg: np.ndarray, segments: list[Segment]) -> None:
+    """Components of the masked points -> things; see the module docstring for the main object."""
     idx = np.flatnonzero(mask)
     if len(idx) == 0:
         return
-    cells = np.floor(points[idx] / voxel).astype(np.int64)
-    comp = _components(cells)
-    groups = [idx[comp == k] for k in range(comp.max() + 1)
-              if len(np.unique(cells[comp == k], axis=0)) >= min_voxels]
-    if not groups:
-        return
-    dist = [float(np.min(np.linalg.norm(points[g] - focus, axis=1))) for g in groups]
-    order = [int(np.argmin(dist))] + [k for k in np.argsort([-len(g) for g in groups]) if k != np.argmin(dist)]
-    for rank, k in enumerate(order):
+    comp = _components(np.floor(points[idx] / (config.link_voxels * voxel)).astype(np.int64))
+    groups = [idx[comp == k] for k in range(comp.max() + 1)]
+    frame = _frame(up)
+    local = (points - focus) @ frame.T  # x, y across the support, z along up; focus at 0
+    main_k = main_component(groups, local, config.core_radii * radius)
+    parts = [k for k in range(len(groups)) if k == main_k or
+             _inside_footprint(local[groups[k]], local[groups[main_k]], config.footprint_margin)]
+    main = np.concatenate([groups[k] for k in parts])
+    others = [g for k, g in enumerate(groups) if k not in parts]
+    min_pts = config.min_object_fraction * len(main)
+    others = [g for g in others if len(g) >= min_pts and _n_cells(points[g], voxel) >= config.min_voxels]
+    for rank, g in enumerate([main] + sorted(others, key=len, reverse=True)):
         sid = len(segments) + 1
-        seg[groups[k]] = sid
+        seg[g] = sid
         segments.append(Segment(sid, OBJECT, "main_object" if rank == 0 else f"object_{rank}", colour_for(sid)))
+
+
+def main_component(groups: list[np.ndarray], local: np.ndarray, core: float) -> int:
+    """Index of the group with the most points within ``core`` of the vertical line through the
+    focus (``local`` (N,3): points in the support frame, focus at the origin); when none has
+    any, the group whose nearest point is nearest the focus."""
+    near = [int(np.sum(np.hypot(local[g, 0], local[g, 1]) <= core)) for g in groups]
+    if max(near) > 0:
+        return int(np.argmax(near))
+    return int(np.argmin([np.min(np.linalg.norm(local[g], axis=1)) for g in groups]))
+
+
+def _inside_footprint(part: np.ndarray, main: np.ndarray, margin: float) -> bool:
+    """Whether most of ``part`` (K,3 support-frame points) lies within the horizontal box of
+    ``main`` grown by ``margin`` of its size (a fragment of the main object, not a neighbour)."""
+    lo, hi = main[:, :2].min(0), main[:, :2].max(0)
+    grow = margin * (hi - lo)
+    inside = np.all((part[:, :2] >= lo - grow) & (part[:, :2] <= hi + grow), axis=1)
+    top = main[:, 2].max() + margin * (main[:, 2].max() - main[:, 2].min())
+    return bool(np.mean(inside & (part[:, 2] <= top)) > 0.5)
+
+
+def _n_cells(points: np.ndarray, voxel: float) -> int:
+    return len(np.unique(np.floor(points / voxel).astype(np.int64), axis=0))
