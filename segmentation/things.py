@@ -230,7 +230,11 @@ def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:
         return LAMP if long < 0.6 else SHELF
     if top < 0.35:
         return OBJECT
-    top_up = local[facing_up & (z > top - 2 * voxel)]
+    # the top face is sought below the 97th percentile: a few stray points above a table top (a
+    # cup's rim left on it, a floater: 1 % of a side table's points in touching-0 at 15 minutes)
+    # must not lift the band above the top itself
+    face = min(top, float(np.percentile(z, 97)))
+    top_up = local[facing_up & (z > face - 2 * voxel)]
     # the top face's share of the footprint's own cells (not of its bounding box: a sliver of a
     # neighbour left on a split-off part would stretch the box and hide the table)
     foot = len({tuple(c) for c in np.floor(local[:, :2] / voxel).astype(int)})

@@ -90,3 +90,29 @@ def test_legs_left_on_the_neighbour_rejoin_a_lifted_table_top() -> None:
     grounded = np.concatenate([t, l[:200]])
     out = reattach_legs([grounded, np.concatenate([l[200:], s])], [0, 0], pts, VOX)
     assert len(out[0]) == len(grounded)
+
+
+def test_a_side_table_with_stray_points_above_its_top_is_still_a_table() -> None:
+    """classify: a 0.5 x 0.5 m top at 0.55 m on legs, plus 1.5 % of its points scattered 2-12 cm
+    above the top (what a rendered field leaves there): the top face still covers the footprint
+    -> table; a chair (seat at 0.45 m, a back up to 0.9 m on one edge) stays a chair."""
+    from cloudstudio.segmentation.things import CHAIR, classify
+
+    rng = np.random.default_rng(0)
+    top = _grid(-0.25, 0.25, -0.25, 0.25, 0.55)
+    legs = np.concatenate([np.stack([np.full(300, x), np.full(300, y), np.linspace(0.0, 0.54, 300)], 1)
+                           for x in (-0.22, 0.22) for y in (-0.22, 0.22)])
+    table = np.concatenate([top, legs])
+    stray = np.column_stack([rng.uniform(-0.2, 0.2, (int(0.015 * len(table)), 2)),
+                             rng.uniform(0.57, 0.67, int(0.015 * len(table)))])
+    pts = np.concatenate([table, stray])
+    facing_up = np.zeros(len(pts), bool)
+    facing_up[:len(top)] = True
+    facing_up[len(table):] = True
+    assert classify(pts, facing_up, VOX) == TABLE
+    seat = _grid(-0.22, 0.22, -0.22, 0.22, 0.45)
+    back = np.stack(np.meshgrid(np.arange(-0.22, 0.22, VOX / 2), [-0.22], np.arange(0.45, 0.9, VOX / 2)), -1).reshape(-1, 3)
+    chair = np.concatenate([seat, back, legs * [1, 1, 0.45 / 0.55]])
+    up = np.zeros(len(chair), bool)
+    up[:len(seat)] = True
+    assert classify(chair, up, VOX) == CHAIR
