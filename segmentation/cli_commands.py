@@ -8,6 +8,8 @@ segment: PROJECT with a trained radiance field (PROJECT/model) is segmented from
 RENDERED from the field (segmentation.nerf_source; --scale and --max-views set the speed), with
 one progress line per rendered view on stderr; a synthetic scene folder (it holds gt.json) may
 instead fuse its ground-truth depth with --gt-depth. Labels are written to PROJECT/labels/.
+--proposer MODULE:FUNCTION plugs a user's own 2D model into the 2D-boundary split
+(segmentation.proposals).
 """
 
 from __future__ import annotations
@@ -32,6 +34,11 @@ def add_parsers(sub) -> None:
                    help=f"use at most this many views (default {DEFAULT_VIEWS} rendered, all with --gt-depth)")
     p.add_argument("--voxel", type=float, default=None, help="TSDF voxel size in scene units (default: from the extent)")
     p.add_argument("--no-split", action="store_true", help="do not split objects along 2D boundaries")
+    p.add_argument("--proposer", default=None, metavar="MODULE:FUNCTION",
+                   help="your own local 2D segmentation model for the 2D boundaries: a function taking an "
+                        "(H, W, 3) uint8 image and returning (H, W) integer region ids, named as "
+                        "MODULE:FUNCTION or path/to/file.py:FUNCTION (its module is imported, i.e. run). "
+                        "Default: OpenCV graph segmentation")
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="rendering device")
     p.set_defaults(func=cmd_segment)
 
@@ -91,10 +98,19 @@ def cmd_segment(args: argparse.Namespace) -> int:
     import sys
     import time
 
+    from cloudstudio.io.errors import InputError
     from cloudstudio.segmentation.fusion import FusionConfig
     from cloudstudio.segmentation.pipeline import SegmentConfig, rendered_depth_config, segment
 
     project = Path(args.project)
+    proposer = None
+    if getattr(args, "proposer", None):
+        from cloudstudio.segmentation.proposals import load_proposer
+
+        if args.no_split:
+            raise InputError("--proposer and --no-split contradict each other: the proposer's regions "
+                             "are only used to split objects.", "Leave one of them out.")
+        proposer = load_proposer(args.proposer)  # before any rendering: a bad name fails at once
     if not args.gt_depth:
         import torch
 
@@ -105,7 +121,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(base, fusion=FusionConfig(voxel=args.voxel),
                               split=dataclasses.replace(base.split, enabled=not args.no_split))
     print("Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
-    scene, times = segment(src, src.c2w[src.indices], cfg)
+    scene, times = segment(src, src.c2w[src.indices], cfg, proposer=proposer)
     out = scene.save(project)
     for s in sorted(scene.segments.values(), key=lambda s: s.id):
         print(f"{s.id:4d}  {s.name}")

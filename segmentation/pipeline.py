@@ -62,10 +62,12 @@ class _Views:
         return iter(self._views)
 
 
-def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None = None
+def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None = None, proposer=None
             ) -> tuple[PanopticScene, dict[str, float]]:
     """-> (PanopticScene, {stage: seconds}) for the views of ``source``. ``config`` None: the
-    defaults, or ``rendered_depth_config()`` for a source that says ``rendered_depth = True``."""
+    defaults, or ``rendered_depth_config()`` for a source that says ``rendered_depth = True``.
+    ``proposer``: a user's 2D region model for the split (segmentation.proposals; None: OpenCV
+    graph segmentation)."""
     if config is None:
         config = rendered_depth_config() if getattr(source, "rendered_depth", False) else SegmentConfig()
     t = {"start": time.perf_counter()}
@@ -80,7 +82,7 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None =
     rest = np.flatnonzero((st.label == 0) & ~st.outside)
     things = segment_things(cloud.points[rest], cloud.normals[rest], st.up, floor_h, cloud.voxel, config.things)
     t["things"] = time.perf_counter()
-    things = _split_things(things, cloud, rest, st.up, floor_h, views, config)
+    things = _split_things(things, cloud, rest, st.up, floor_h, views, config, proposer)
     ghost = absorb_ghosts([rest[th.indices] for th in things], cloud.points, cloud.colors, st.planes,
                           st.plane_index, config.cleanup)
     for th, k in zip(things, ghost):
@@ -107,12 +109,12 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None =
 
 
 def _split_things(things: list[Thing], cloud, rest: np.ndarray, up: np.ndarray, floor_h: float,
-                  views: list[View], config: SegmentConfig) -> list[Thing]:
+                  views: list[View], config: SegmentConfig, proposer=None) -> list[Thing]:
     """Things split where 2D boundaries agree across views (split2d), each part classified anew."""
     if not config.split.enabled or not things:
         return things
     parts = split_by_2d_boundaries([th.indices for th in things], cloud.points[rest], cloud.colors[rest],
-                                   views, cloud.voxel, config.split)
+                                   views, cloud.voxel, config.split, proposer)
     if len(parts) == len(things):
         return things
     R = _frame(np.asarray(up, float))

@@ -8,7 +8,8 @@ object (texture, shading, a segmentation's whims) move from view to view.
 Method:
 1. each view's colour image (captured or rendered) is median-filtered (procedural confetti and
    small print are not object boundaries) and cut into regions by OpenCV's graph segmentation
-   (Felzenszwalb-Huttenlocher, ``cv2.ximgproc.segmentation``);
+   (Felzenszwalb-Huttenlocher, ``cv2.ximgproc.segmentation``), or by a user's own 2D model
+   plugged in as a *proposer* (segmentation.proposals);
 2. every 3D surface point of a thing is projected into each view; it is *seen* there when the
    view's depth at that pixel agrees with its z within ``visible_voxels`` (occlusion test) and
    then carries that view's region id;
@@ -77,11 +78,19 @@ def region_labels(rgb: np.ndarray, cfg: Split2DConfig) -> np.ndarray:
     return lab
 
 
-def view_labels(points: np.ndarray, views: list, voxel: float, cfg: Split2DConfig) -> np.ndarray:
-    """(V,N) int32 region id of each point in each view, -1 where the view does not see it."""
+def view_labels(points: np.ndarray, views: list, voxel: float, cfg: Split2DConfig,
+                proposer=None) -> np.ndarray:
+    """(V,N) int32 region id of each point in each view, -1 where the view does not see it.
+    ``proposer`` (segmentation.proposals): rgb (H,W,3) uint8 -> (H,W) region ids; None: the
+    graph segmentation (region_labels)."""
+    from cloudstudio.segmentation.proposals import check_regions, proposer_name
+
     out = np.full((len(views), len(points)), -1, np.int32)
     for k, (rgb, depth, intr, c2w) in enumerate(views):
-        regions = region_labels(rgb, cfg)
+        if proposer is None:
+            regions = region_labels(rgb, cfg)
+        else:
+            regions = check_regions(proposer(rgb), rgb, proposer_name(proposer))
         R, t = np.asarray(c2w)[:3, :3], np.asarray(c2w)[:3, 3]
         cam = (points - t) @ R
         z = cam[:, 2]
@@ -207,8 +216,9 @@ def _join_similar(big: np.ndarray, comp: np.ndarray, lab: np.ndarray, min_delta_
 
 
 def split_by_2d_boundaries(clusters: list[np.ndarray], points: np.ndarray, colors: np.ndarray, views: list,
-                           voxel: float, cfg: Split2DConfig = Split2DConfig()) -> list[np.ndarray]:
-    """Every cluster (index array into ``points``) split into its parts (see the module docstring)."""
+                           voxel: float, cfg: Split2DConfig = Split2DConfig(), proposer=None) -> list[np.ndarray]:
+    """Every cluster (index array into ``points``) split into its parts (see the module docstring);
+    ``proposer``: the 2D regions of each view (segmentation.proposals; None: graph segmentation)."""
     if not cfg.enabled or not clusters or not views:
         return list(clusters)
     if len(views) > cfg.max_views:
@@ -216,7 +226,7 @@ def split_by_2d_boundaries(clusters: list[np.ndarray], points: np.ndarray, color
     allidx = np.unique(np.concatenate(clusters))
     sub = np.full(len(points), -1)
     sub[allidx] = np.arange(len(allidx))
-    labels = view_labels(points[allidx], views, voxel, cfg)
+    labels = view_labels(points[allidx], views, voxel, cfg, proposer)
     lab = _lab(colors[allidx])
     out = []
     for c in clusters:
