@@ -7,12 +7,14 @@ here every size is relative to the capture itself (ObjectCentricConfig, in captu
 - the focus point is the point nearest to every camera's optical axis (least squares); the
   capture radius is the median camera-to-focus distance. Depth beyond ``depth_max_radii`` radii
   is background and is not fused; the voxel is ``voxel_radii`` radii;
+- only depth that other views confirm is fused (``consistent_views``: a briefly trained field
+  renders plain surfaces as fog at a different depth in every view);
 - the support (a table or the floor) is found by RANSAC among the points within
   ``support_reach_radii`` of the focus, with an inlier distance of ``plane_tol_radii`` (rendered
   depth of a briefly trained field is noisy, a voxel is too tight): the plane nearest below the
-  focus point, on the cameras' side, preferring planes within ``angle_deg`` of the cameras' up
-  (io.dataset.estimate_up), which is only a hint: the support's normal becomes up. Every fused
-  point within the inlier distance of that plane is support;
+  focus point, on the cameras' side, within ``angle_deg`` of the up hint (``up_hint``: the normal
+  of the ring of cameras), or none; the support's normal becomes up. Every fused point within the
+  inlier distance of that plane is support;
 - other large planes of the rest of the cloud are stuff: walls (vertical), a floor below the
   support, a ceiling above the cameras (a level plane between the support and the cameras is a
   table top: a thing);
@@ -48,18 +50,21 @@ class ObjectCentricConfig:
 
     voxel_radii: float = 1 / 150
     depth_max_radii: float = 2.5
-    angle_deg: float = 35.0             # a level plane is within this of the up hint
+    angle_deg: float = 45.0              # a level plane is within this of the up hint (a ring
+                                         # of cameras is often tilted 30-40 degrees to the table)
     plane_tol_radii: float = 0.012       # RANSAC inlier distance
     support_reach_radii: float = 1.0     # the support is searched among points this near the focus
     min_plane_radii2: float = 0.05       # smallest support plane
     min_stuff_radii2: float = 0.5        # smallest wall / floor / ceiling plane
+    agree_rel: float = 0.03              # depth agreement between views (relative)
+    min_agree: int = 2                   # a pixel is fused when this many other views agree
     lift_radii: float = 0.02             # object points lie higher than this over the support
-    link_voxels: float = 3.0             # component cell size, in voxels
+    link_voxels: float = 6.0             # component cell size, in voxels
     core_radii: float = 0.25             # the main object has most points this near the focus line
-    footprint_margin: float = 0.15       # a component within its footprint grown by this joins it
+    footprint_margin: float = 0.3        # a component within its footprint grown by this joins it
     min_object_fraction: float = 0.03    # of the main object's points; smaller things are dropped
     min_voxels: int = 50                 # cells of voxel size; smaller things are dropped
-    max_planes: int = 6
+    max_planes: int = 8                  # RANSAC planes tried, near the focus and in the rest
 
 
 def focus_point(c2w: np.ndarray) -> np.ndarray:
@@ -114,11 +119,67 @@ def segment_object_centric(source: DepthSource, c2w: np.ndarray,
     if not _converging(c2w):
         focus, radius = capture_frame(c2w, _median_depth(source))
     voxel = radius * config.voxel_radii
-    cloud = fuse(source, FusionConfig(voxel=voxel, depth_max=config.depth_max_radii * radius))
+    views = list(source.views())
+    if config.min_agree > 0:
+        views = consistent_views(views, config.agree_rel, config.min_agree)
+    cloud = fuse(_Views(views), FusionConfig(voxel=voxel, depth_max=config.depth_max_radii * radius))
     t1 = time.perf_counter()
     scene = segment_cloud(cloud, c2w, config)
     return scene, {"fusion": t1 - t0, "segment": time.perf_counter() - t1, "voxel": voxel, "radius": radius,
                    "depth_max": config.depth_max_radii * radius, "points": float(len(cloud))}
+
+
+class _Views:
+    """A DepthSource over a list of views."""
+
+    def __init__(self, views: list) -> None:
+        self._views = views
+
+    def views(self):
+        return iter(self._views)
+
+
+def consistent_views(views: list, rel: float = 0.03, min_agree: int = 2) -> list:
+    """The views (rgb, z-depth (H,W), Intrinsics, c2w) with depth 0 where fewer than
+    ``min_agree`` other views confirm it: the pixel's surface point, projected into another view,
+    lands on a pixel whose depth is within ``rel`` (relative) of the point's depth there.
+
+    A briefly trained field's median depth on plain surfaces is fog: each view puts it elsewhere
+    (the cup capture after 300 steps: the rendered depth at COLMAP points is a median 12x theirs),
+    while a real surface is where every view sees it; fusing only what others confirm is the
+    geometric consistency check of multi-view stereo. A view occluded there neither confirms nor
+    refutes. Cost: V*(V-1) reprojections of H*W points."""
+    from cloudstudio.segmentation.fusion import backproject
+
+    out = []
+    for i, (rgb, depth, intr, c2w) in enumerate(views):
+        hit = np.flatnonzero(np.asarray(depth).reshape(-1) > 0)
+        world = backproject(np.asarray(depth, np.float32), intr, c2w)  # row-major order of ``hit``
+        agree = np.zeros(len(hit), np.int32)
+        for j, (_, dj, ij, mj) in enumerate(views):
+            if j != i:
+                agree += _confirmed(world, dj, ij, mj, rel)
+        keep = np.zeros(depth.size, bool)
+        keep[hit[agree >= min_agree]] = True
+        out.append((rgb, np.where(keep.reshape(depth.shape), depth, 0).astype(np.float32), intr, c2w))
+    return out
+
+
+def _confirmed(world: np.ndarray, depth: np.ndarray, intr, c2w: np.ndarray, rel: float) -> np.ndarray:
+    """(K,) bool: world points (K,3) whose z-depth in the view (``depth`` (H,W), 0 = none) agrees
+    with the view's depth at the pixel they project to, within ``rel``."""
+    cam = (world - c2w[:3, 3]) @ c2w[:3, :3]
+    z = cam[:, 2]
+    front = z > 1e-9
+    u = np.full(len(z), -1, np.int64)
+    v = np.full(len(z), -1, np.int64)
+    u[front] = np.floor(intr.fx * cam[front, 0] / z[front] + intr.cx).astype(np.int64)
+    v[front] = np.floor(intr.fy * cam[front, 1] / z[front] + intr.cy).astype(np.int64)
+    ok = front & (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
+    out = np.zeros(len(z), bool)
+    d = depth[v[ok], u[ok]]
+    out[ok] = (d > 0) & (np.abs(d - z[ok]) <= rel * z[ok])
+    return out
 
 
 def segment_cloud(cloud: SurfaceCloud, c2w: np.ndarray,
@@ -184,20 +245,21 @@ def _planes(cloud: SurfaceCloud, idx: np.ndarray, radius: float, min_area: float
 def find_support(cloud: SurfaceCloud, centres: np.ndarray, focus: np.ndarray, radius: float, up: np.ndarray,
                  config: ObjectCentricConfig = ObjectCentricConfig()) -> tuple[np.ndarray, float] | None:
     """(unit normal towards the cameras, d) of the plane the object stands on (n . x + d = height
-    over it), or None: among RANSAC planes of the points near the focus, those with the focus and
-    the cameras on the same side; planes within ``angle_deg`` of ``up`` first, then the nearest
-    to the focus. ``centres`` (V,3) camera centres."""
+    over it), or None: the RANSAC plane of the points near the focus nearest below the focus,
+    among those within ``angle_deg`` of ``up`` with the focus and the cameras on the same side.
+    None rather than a tilted plane: where a briefly trained field shows only the object (the
+    floor rendered as distant fog), the planes found are the object's own faces. ``centres``
+    (V,3) camera centres."""
     near = np.flatnonzero(np.linalg.norm(cloud.points - focus, axis=1) <= config.support_reach_radii * radius)
-    planes = _planes(cloud, near, radius, config.min_plane_radii2 * radius ** 2, 3, config)
+    planes = _planes(cloud, near, radius, config.min_plane_radii2 * radius ** 2, config.max_planes, config)
     cands = []
     for n, d, _ in planes:
         side = np.sign(np.mean(centres @ n + d)) or 1.0
         n, d = n * side, d * side
         h = float(focus @ n + d)  # height of the focus point over the plane
-        if h > 0:
-            level = abs(float(n @ up)) >= np.cos(np.radians(config.angle_deg))
-            cands.append((not level, h, (n, d)))
-    return min(cands, key=lambda c: c[:2])[2] if cands else None
+        if h > 0 and float(n @ up) >= np.cos(np.radians(config.angle_deg)):
+            cands.append((h, (n, d)))
+    return min(cands, key=lambda c: c[0])[1] if cands else None
 
 
 def _other_stuff(cloud: SurfaceCloud, seg: np.ndarray, segments: list[Segment], up: np.ndarray, radius: float,

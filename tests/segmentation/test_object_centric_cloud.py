@@ -137,3 +137,32 @@ def test_up_hint_when_the_down_axes_cancel() -> None:
     up = up_hint(c2w, FOCUS)
     # the focus-to-camera direction instead: 35 degrees elevation, sin 35 = 0.57 up
     assert up @ [0, 0, 1] == pytest.approx(np.sin(np.radians(35.0)))
+
+
+def plane_depth(c2w: np.ndarray, intr) -> np.ndarray:
+    """(H,W) exact z-depth of the plane z = 0 seen by camera ``c2w`` (0 where it is not hit)."""
+    v, u = np.mgrid[0:intr.height, 0:intr.width]
+    d_cam = np.stack([(u + 0.5 - intr.cx) / intr.fx, (v + 0.5 - intr.cy) / intr.fy, np.ones(u.shape)], -1)
+    d_world = d_cam @ c2w[:3, :3].T
+    t = -c2w[2, 3] / d_world[..., 2]  # ray parameter where the ray meets z = 0 (z-depth, as d_cam.z = 1)
+    return np.where(t > 0, t, 0).astype(np.float32)
+
+
+def test_consistent_views_drop_what_other_views_do_not_confirm() -> None:
+    from cloudstudio.io.cameras import Intrinsics
+    from cloudstudio.segmentation.object_centric import consistent_views
+
+    intr = Intrinsics(width=80, height=60, fx=60.0, fy=60.0, cx=40.0, cy=30.0)
+    cams = ring(3, elevation_deg=60.0)
+    views = [(np.zeros((60, 80, 3), np.uint8), plane_depth(c, intr), intr, c) for c in cams]
+    fog = views[0][1].copy()
+    fog[20:40, 30:50] *= 3.0  # a patch of fog: three times too deep, where no other view sees it
+    views[0] = (views[0][0], fog, intr, cams[0])
+    out = consistent_views(views, rel=0.03, min_agree=1)
+    assert not out[0][1][20:40, 30:50].any()
+    # the rest of view 0: kept where another view sees the same floor (most of it: the views
+    # look at one point from 60 degrees up, 120 degrees apart)
+    rest = np.ones((60, 80), bool)
+    rest[20:40, 30:50] = False
+    assert (out[0][1][rest] > 0).mean() > 0.5
+    np.testing.assert_array_equal(out[0][1][out[0][1] > 0], fog[out[0][1] > 0])  # kept as it was
