@@ -150,16 +150,50 @@ class CachedViews:
 
 
 # ---------------------------------------------------------------- figures of one view
-def _overlay(scene, view, seg: np.ndarray, main_id: int) -> np.ndarray:
-    """(H, 3W, 3) uint8: rendered rgb | segment colours | main object highlighted."""
+def _overlay(scene, view, seg: np.ndarray, projected: np.ndarray, main_id: int) -> np.ndarray:
+    """(H, 4W, 3) uint8: rendered rgb | segment colours of the label field looked up at the view's
+    depth | of the 3D labels projected into the view | main object (projected) highlighted."""
     rgb = view[0]
     pal = np.zeros((max(scene.segments, default=0) + 1, 3), np.uint8)
     for s in scene.segments.values():
         pal[s.id] = s.colour
-    colours = pal[np.clip(seg, 0, len(pal) - 1)]
     hl = rgb.copy()
-    hl[seg == main_id] = (0.4 * hl[seg == main_id] + 0.6 * np.array([255, 40, 40])).astype(np.uint8)
-    return np.hstack([rgb, colours, hl])
+    m = projected == main_id
+    hl[m] = (0.4 * hl[m] + 0.6 * np.array([255, 40, 40])).astype(np.uint8)
+    return np.hstack([rgb, pal[np.clip(seg, 0, len(pal) - 1)], pal[np.clip(projected, 0, len(pal) - 1)], hl])
+
+
+def project_labels(scene, intr, c2w: np.ndarray, splat_voxels: float = 2.0) -> np.ndarray:
+    """(H,W) int32 segment ids of the labelled 3D points splatted into a view, nearest first
+    (a z-buffer over labelled points only; 0 = none): the 3D labels' own mask of the view,
+    independent of that view's rendered depth. Each point covers a square of side
+    ``splat_voxels`` voxels at its depth (at least one pixel)."""
+    keep = scene.field.segment > 0
+    pts, ids = scene.field.points[keep], scene.field.segment[keep]
+    cam = (pts - c2w[:3, 3]) @ c2w[:3, :3]
+    front = cam[:, 2] > 1e-9
+    cam, ids = cam[front], ids[front]
+    u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
+    v = intr.fy * cam[:, 1] / cam[:, 2] + intr.cy
+    half = np.maximum(0, np.floor(0.5 * splat_voxels * scene.field.voxel * intr.fx / cam[:, 2])).astype(int)
+    out = np.zeros((intr.height, intr.width), np.int32)
+    zbuf = np.full((intr.height, intr.width), np.inf)
+    order = np.argsort(-cam[:, 2])  # farthest first: nearer points overwrite
+    for k in range(int(half.max(initial=0)) + 1):
+        sel = order[half[order] >= k] if k else order
+        for dy in range(-k, k + 1):
+            for dx in range(-k, k + 1):
+                if k and max(abs(dx), abs(dy)) != k:
+                    continue  # ring k only: inner offsets were written at smaller k
+                x = np.floor(u[sel]).astype(int) + dx
+                y = np.floor(v[sel]).astype(int) + dy
+                ok = (x >= 0) & (x < intr.width) & (y >= 0) & (y < intr.height)
+                x, y, z, i = x[ok], y[ok], cam[sel[ok], 2], ids[sel[ok]]
+                nearer = z < zbuf[y, x]
+                # with repeated pixels the last write wins; ``sel`` is farthest first, so it is the nearest
+                zbuf[y[nearer], x[nearer]] = z[nearer]
+                out[y[nearer], x[nearer]] = i[nearer]
+    return out
 
 
 def project_rect(points: np.ndarray, intr, c2w: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -201,24 +235,29 @@ def grabcut_foreground(rgb: np.ndarray, rect: tuple[int, int, int, int], margin:
     return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
 
 
-def view_figures(scene, view, seg: np.ndarray, main_id: int | None, depth_max: float) -> dict:
-    """Measured figures of one view's segment map ``seg`` (H,W) (see the module docstring);
-    ``depth_max``: the fusion's depth limit (capture units): pixels the field puts farther are
-    background, never labelled (``near_fraction``: the pixels within it)."""
+def view_figures(scene, view, seg: np.ndarray, projected: np.ndarray, main_id: int | None, depth_max: float) -> dict:
+    """Measured figures of one view (see the module docstring): ``seg`` (H,W) the label field
+    looked up at the view's depth, ``projected`` (H,W) the 3D labels projected (suffix
+    ``_projected``); ``depth_max``: the fusion's depth limit (capture units): pixels the field
+    puts farther are background, never labelled (``near_fraction``: the pixels within it)."""
     hit = (view[1] > 0) & (view[1] <= depth_max)
     ids = np.unique(seg[seg > 0])
     rec = {"main_area_fraction": float(np.mean(seg == main_id)) if main_id else 0.0,
-           "labelled_fraction": float(np.mean(seg > 0)), "near_fraction": float(np.mean(hit)),
+           "main_area_fraction_projected": float(np.mean(projected == main_id)) if main_id else 0.0,
+           "labelled_fraction": float(np.mean(seg > 0)), "labelled_fraction_projected": float(np.mean(projected > 0)),
+           "near_fraction": float(np.mean(hit)),
            "labelled_of_near": float(np.mean(seg[hit] > 0)) if hit.any() else 0.0,
            "instances_seen": int(sum(scene.segments[int(i)].thing for i in ids if int(i) in scene.segments)),
-           "grabcut_iou": None, "grabcut_coverage": None}
+           "grabcut_iou": None, "grabcut_coverage": None, "grabcut_iou_projected": None,
+           "grabcut_coverage_projected": None}
     if main_id:
         rect = project_rect(scene.points(main_id), view[2], view[3])
         fg = grabcut_foreground(view[0], rect) if rect is not None else None
         if fg is not None and fg.any():
-            main = seg == main_id
-            rec["grabcut_iou"] = float((main & fg).sum() / (main | fg).sum())
-            rec["grabcut_coverage"] = float((main & fg).sum() / fg.sum())
+            for suffix, labels in (("", seg), ("_projected", projected)):
+                main = labels == main_id
+                rec["grabcut_iou" + suffix] = float((main & fg).sum() / (main | fg).sum())
+                rec["grabcut_coverage" + suffix] = float((main & fg).sum() / fg.sum())
     return rec
 
 
@@ -280,9 +319,10 @@ def run(name: str, work: Path, minutes: float, image_scale: float, n_views: int 
     for i in (central, second):
         view = src.view(i)
         seg = scene.field.segment_map(view[1], view[2], view[3])
+        projected = project_labels(scene, view[2], view[3])
         png = out_dir / f"panoptic-real-{name}-view{i}.png"
-        cv2.imwrite(str(png), _overlay(scene, view, seg, main.id if main else -1)[..., ::-1])
-        rec["views"][str(i)] = {"png": png.name, **view_figures(scene, view, seg, main.id if main else None,
+        cv2.imwrite(str(png), _overlay(scene, view, seg, projected, main.id if main else -1)[..., ::-1])
+        rec["views"][str(i)] = {"png": png.name, **view_figures(scene, view, seg, projected, main.id if main else None,
                                                                 stages["depth_max"])}
     if main is not None:
         rec.update(main_box(scene, main.id, stages["radius"]))
