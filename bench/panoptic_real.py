@@ -14,13 +14,18 @@ There is no ground truth, so what is reported is what can be measured, per shown
 central view: the training camera whose optical axis passes nearest the focus point; and one
 half-way round the list of views): the main object's mask area fraction, the fraction of pixels
 labelled (of all, and of those the field puts within the fused depth range), the number of instances seen,
-and the agreement of the main object's mask (from the 3D labels) with an independent 2D
-foreground estimate, OpenCV GrabCut seeded with the rectangle of the projected main object
-(IoU, and the fraction of GrabCut's foreground labelled main: coverage). Per capture: segments,
-instances, the main object's bounding box in capture units and in capture radii (in the
-support's frame, up = support normal), and the seconds after training (render + segmentation).
-Masks of the two views are written as PNGs (rendered colour | panoptic colours | main object
-highlighted) to bench/results/panoptic-real-<name>-view<i>.png (gitignored), figures to
+and the agreement of the main object's mask with an independent 2D foreground estimate, OpenCV
+GrabCut seeded with the rectangle of the projected main object (IoU, and the fraction of
+GrabCut's foreground labelled main: coverage; the rectangle comes from the labels, so this
+checks the mask's shape inside it, not where it is). Each view's masks come two ways: the label
+field looked up at the view's own rendered depth (what the editor shows; keys without suffix),
+and the 3D labels projected into the view with a z-buffer (``_projected``: independent of that
+view's depth, which a briefly trained field renders as distant fog on plain surfaces). Per
+capture: segments, instances, the main object's bounding box in capture units and in capture
+radii (in the support's frame, up = support normal), and the seconds after training (render +
+segmentation). Masks of the two views are written as PNGs (rendered colour | label-field
+colours | projected 3D label colours | main object (projected) highlighted) to
+bench/results/panoptic-real-<name>-view<i>.png (gitignored), figures to
 bench/results/panoptic-real-<name>.json.
 """
 
@@ -167,7 +172,7 @@ def project_labels(scene, intr, c2w: np.ndarray, splat_voxels: float = 2.0) -> n
     """(H,W) int32 segment ids of the labelled 3D points splatted into a view, nearest first
     (a z-buffer over labelled points only; 0 = none): the 3D labels' own mask of the view,
     independent of that view's rendered depth. Each point covers a square of side
-    ``splat_voxels`` voxels at its depth (at least one pixel)."""
+    ``splat_voxels`` voxels at its depth (one to seven pixels)."""
     keep = scene.field.segment > 0
     pts, ids = scene.field.points[keep], scene.field.segment[keep]
     cam = (pts - c2w[:3, 3]) @ c2w[:3, :3]
@@ -175,7 +180,8 @@ def project_labels(scene, intr, c2w: np.ndarray, splat_voxels: float = 2.0) -> n
     cam, ids = cam[front], ids[front]
     u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
     v = intr.fy * cam[:, 1] / cam[:, 2] + intr.cy
-    half = np.maximum(0, np.floor(0.5 * splat_voxels * scene.field.voxel * intr.fx / cam[:, 2])).astype(int)
+    # a point nearer than a few voxels to the camera would cover the image: at most 7x7 pixels
+    half = np.clip(np.floor(0.5 * splat_voxels * scene.field.voxel * intr.fx / cam[:, 2]), 0, 3).astype(int)
     out = np.zeros((intr.height, intr.width), np.int32)
     zbuf = np.full((intr.height, intr.width), np.inf)
     order = np.argsort(-cam[:, 2])  # farthest first: nearer points overwrite
