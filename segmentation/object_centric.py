@@ -57,7 +57,8 @@ class ObjectCentricConfig:
     min_plane_radii2: float = 0.05       # smallest support plane
     min_stuff_radii2: float = 0.5        # smallest wall / floor / ceiling plane
     agree_rel: float = 0.03              # depth agreement between views (relative)
-    min_agree: int = 2                   # a pixel is fused when this many other views agree
+    min_agree: int = 2                   # a pixel is fused when this many other views agree (at
+                                         # most all the others: 1 of 2 views, none of 1)
     lift_radii: float = 0.02             # object points lie higher than this over the support
     link_voxels: float = 6.0             # component cell size, in voxels
     core_radii: float = 0.25             # the main object has most points this near the focus line
@@ -120,8 +121,9 @@ def segment_object_centric(source: DepthSource, c2w: np.ndarray,
         focus, radius = capture_frame(c2w, _median_depth(source))
     voxel = radius * config.voxel_radii
     views = list(source.views())
-    if config.min_agree > 0:
-        views = consistent_views(views, config.agree_rel, config.min_agree)
+    agree = min(config.min_agree, len(views) - 1)  # two views can only confirm each other once
+    if agree > 0:
+        views = consistent_views(views, config.agree_rel, agree)
     cloud = fuse(_Views(views), FusionConfig(voxel=voxel, depth_max=config.depth_max_radii * radius))
     t1 = time.perf_counter()
     scene = segment_cloud(cloud, c2w, config)

@@ -59,3 +59,11 @@ def test_empty_depth_gives_an_empty_scene(orbit) -> None:
     src = _KeepClasses(orbit, keep=[], indices=[0, 5])
     scene, _ = segment_object_centric(src, src.c2w[src.indices])
     assert len(scene) == 0 and scene.things() == []
+
+
+@pytest.mark.parametrize("n_views", [1, 2])
+def test_few_views_give_a_scene(orbit, n_views: int) -> None:
+    # one view cannot be confirmed by another (fused as it is); two confirm each other once
+    src = _KeepClasses(orbit, keep=[1, 4, 9], indices=[0, 4][:n_views])
+    scene, st = segment_object_centric(src, src.c2w[src.indices])
+    assert st["points"] > 0 and len(scene.things()) >= 1
