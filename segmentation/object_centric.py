@@ -24,7 +24,8 @@ here every size is relative to the capture itself (ObjectCentricConfig, in captu
   through the focus point (within ``core_radii``); components inside its footprint (fragments
   of it, such as a handle or a noisy rim) join it; the others are objects too unless they are
   tiny (fewer than ``min_voxels`` cells, or under ``min_object_fraction`` of the main object's
-  points): those stay unlabelled.
+  points), mostly under the support, or farther than ``object_reach_radii`` from the focus' vertical
+  line (background): those stay unlabelled.
 
 Output: a PanopticScene (segment 1 "support", stuff class floor; then "main_object" and the
 other things, class object) whose label field answers any view like the room pipeline's does.
@@ -65,6 +66,7 @@ class ObjectCentricConfig:
     footprint_margin: float = 0.3        # a component within its footprint grown by this joins it
     min_object_fraction: float = 0.03    # of the main object's points; smaller things are dropped
     min_voxels: int = 50                 # cells of voxel size; smaller things are dropped
+    object_reach_radii: float = 1.0      # other things lie this near the focus' vertical line
     max_planes: int = 8                  # RANSAC planes tried, near the focus and in the rest
 
 
@@ -203,7 +205,7 @@ def segment_cloud(cloud: SurfaceCloud, c2w: np.ndarray,
     rest = seg == 0
     if height is not None:
         rest &= height > config.lift_radii * radius
-    _things(cloud.points, rest, focus, up, radius, cloud.voxel, config, seg, segments)
+    _things(cloud.points, rest, height, focus, up, radius, cloud.voxel, config, seg, segments)
     return PanopticScene(LabelField(cloud.points, seg, cloud.voxel), segments, up)
 
 
@@ -287,9 +289,10 @@ def _other_stuff(cloud: SurfaceCloud, seg: np.ndarray, segments: list[Segment], 
         segments.append(Segment(sid, cls, f"{name}_{sid}", colour_for(sid)))
 
 
-def _things(points: np.ndarray, mask: np.ndarray, focus: np.ndarray, up: np.ndarray, radius: float, voxel: float,
-            config: ObjectCentricConfig, seg: np.ndarray, segments: list[Segment]) -> None:
-    """Components of the masked points -> things; see the module docstring for the main object."""
+def _things(points: np.ndarray, mask: np.ndarray, height: np.ndarray | None, focus: np.ndarray, up: np.ndarray,
+            radius: float, voxel: float, config: ObjectCentricConfig, seg: np.ndarray, segments: list[Segment]) -> None:
+    """Components of the masked points -> things; see the module docstring for the main object.
+    ``height`` (N,): over the support (None without one)."""
     idx = np.flatnonzero(mask)
     if len(idx) == 0:
         return
@@ -303,7 +306,8 @@ def _things(points: np.ndarray, mask: np.ndarray, focus: np.ndarray, up: np.ndar
     main = np.concatenate([groups[k] for k in parts])
     others = [g for k, g in enumerate(groups) if k not in parts]
     min_pts = config.min_object_fraction * len(main)
-    others = [g for g in others if len(g) >= min_pts and _n_cells(points[g], voxel) >= config.min_voxels]
+    others = [g for g in others if len(g) >= min_pts and _n_cells(points[g], voxel) >= config.min_voxels
+              and _in_scene(local[g], None if height is None else height[g], config.object_reach_radii * radius)]
     for rank, g in enumerate([main] + sorted(others, key=len, reverse=True)):
         sid = len(segments) + 1
         seg[g] = sid
@@ -328,6 +332,15 @@ def _inside_footprint(part: np.ndarray, main: np.ndarray, margin: float) -> bool
     inside = np.all((part[:, :2] >= lo - grow) & (part[:, :2] <= hi + grow), axis=1)
     top = main[:, 2].max() + margin * (main[:, 2].max() - main[:, 2].min())
     return bool(np.mean(inside & (part[:, 2] <= top)) > 0.5)
+
+
+def _in_scene(part: np.ndarray, height: np.ndarray | None, reach: float) -> bool:
+    """Whether a component (K,3 support-frame points, focus at the origin; ``height`` (K,) over
+    the support or None) is a thing of the captured scene: its median point within ``reach`` of
+    the focus' vertical line and over the support (one mostly under it is the floor beyond a
+    table's edge, one far out is background the cameras only glimpse)."""
+    mid = np.median(part, axis=0)
+    return bool(np.hypot(mid[0], mid[1]) <= reach and (height is None or np.median(height) > 0))
 
 
 def _n_cells(points: np.ndarray, voxel: float) -> int:

@@ -166,3 +166,11 @@ def test_consistent_views_drop_what_other_views_do_not_confirm() -> None:
     rest[20:40, 30:50] = False
     assert (out[0][1][rest] > 0).mean() > 0.5
     np.testing.assert_array_equal(out[0][1][out[0][1] > 0], fog[out[0][1] > 0])  # kept as it was
+
+
+def test_background_far_from_the_focus_is_not_an_object() -> None:
+    # a cylinder 2.5 units out: beyond object_reach_radii (1.0 * RADIUS = 2 units) of the focus line
+    cloud, part = cloud_of(disc(1.2), cylinder(0.15, 0.3), cylinder(0.15, 0.3, centre=(2.5, 0.0)))
+    scene = segment_cloud(cloud, ring())
+    assert [s.name for s in scene.things()] == ["main_object"]
+    assert not scene.field.segment[part == 2].any()
