@@ -173,4 +173,5 @@ def test_background_far_from_the_focus_is_not_an_object() -> None:
     cloud, part = cloud_of(disc(1.2), cylinder(0.15, 0.3), cylinder(0.15, 0.3, centre=(2.5, 0.0)))
     scene = segment_cloud(cloud, ring())
     assert [s.name for s in scene.things()] == ["main_object"]
-    assert not scene.field.segment[part == 2].any()
+    # its foot lies in the support's plane (support); the rest of it is unlabelled
+    assert set(np.unique(scene.field.segment[part == 2])) <= {0, 1}
