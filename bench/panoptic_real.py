@@ -135,18 +135,14 @@ class CachedViews:
 
     def view(self, i: int):
         """(rgb (H,W,3) uint8, z-depth (H,W) float32, Intrinsics, c2w (4,4)) of camera ``i``."""
-        import cv2
-
-        from cloudstudio.segmentation.nerf_source import ray_to_z_depth
+        from cloudstudio.segmentation.nerf_source import median_depth, ray_to_z_depth
 
         k = self.indices.index(i)
         intr = self.data["intrinsics"][k]
         z = ray_to_z_depth(self.data["distance"][k], intr)
         bad = ~np.isfinite(z) | (z <= 0) | (self.data["accumulation"][k] < self.min_accumulation)
         z[bad] = 0.0
-        if self.median_px > 1:  # OpenCV's float median supports 3 and 5 only
-            z = cv2.medianBlur(np.ascontiguousarray(z, np.float32), min(self.median_px, 5))
-            z[bad] = 0.0
+        z = median_depth(z, bad, self.median_px)
         return self.data["rgb"][k], z, intr, self.data["c2w"][k]
 
     def views(self):

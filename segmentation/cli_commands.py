@@ -9,7 +9,8 @@ RENDERED from the field (segmentation.nerf_source; --scale and --max-views set t
 one progress line per rendered view on stderr; a synthetic scene folder (it holds gt.json) may
 instead fuse its ground-truth depth with --gt-depth. Labels are written to PROJECT/labels/.
 --proposer MODULE:FUNCTION plugs a user's own 2D model into the 2D-boundary split
-(segmentation.proposals).
+(segmentation.proposals). --kind object segments a capture of one object (segmentation.object_centric:
+the main object apart from its support, sizes relative to the capture) instead of a room.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ import argparse
 from pathlib import Path
 
 DEFAULT_SCALE, DEFAULT_VIEWS = 0.4, 12  # rendered depth: measured by `bench panoptic --source nerf`
+# --kind object: what `bench panoptic-real` measured on cup, beer and figurine (16 views of about
+# 160x120 pixels, depth median-filtered 5x5)
+OBJECT_VIEWS, OBJECT_PIXELS, OBJECT_MEDIAN_PX = 16, 160 * 120, 5
 
 
 def add_parsers(sub) -> None:
@@ -26,6 +30,10 @@ def add_parsers(sub) -> None:
                        description="Fuse depth into a surface, find floor/walls/ceiling and objects, and "
                        "save labels that are the same in every view under PROJECT/labels/.")
     p.add_argument("project", help="trained project folder (or a synthetic scene folder with --gt-depth)")
+    p.add_argument("--kind", choices=("room", "object"), default="room",
+                   help="room: floor, walls, ceiling and furniture, in metres (a room walked through); "
+                        "object: one object and what it stands on, sizes relative to the capture "
+                        "(a phone walked round a cup or a figurine; any scale). Default room")
     p.add_argument("--gt-depth", action="store_true",
                    help="fuse the ground-truth depth of a synthetic scene folder instead of rendering")
     p.add_argument("--scale", type=float, default=None,
@@ -89,6 +97,12 @@ def _source(args: argparse.Namespace, project: Path):
 
     progress = lambda k, n: print(f"\rRendering depth: view {k}/{n}", end="\n" if k == n else "",
                                   file=sys.stderr, flush=True)
+    if getattr(args, "kind", "room") == "object":
+        src = NerfDepthSource(project, scale=1.0, max_views=args.max_views or OBJECT_VIEWS, on_view=progress,
+                              device=args.device, median_px=OBJECT_MEDIAN_PX)
+        intr0 = src.scene.intrinsics[src.indices[0]]
+        src.scale = args.scale or min(1.0, (OBJECT_PIXELS / (intr0.width * intr0.height)) ** 0.5)
+        return src
     return NerfDepthSource(project, scale=args.scale or DEFAULT_SCALE, max_views=args.max_views or DEFAULT_VIEWS,
                            on_view=progress, device=args.device)
 
@@ -110,6 +124,9 @@ def cmd_segment(args: argparse.Namespace) -> int:
         if args.no_split:
             raise InputError("--proposer and --no-split contradict each other: the proposer's regions "
                              "are only used to split objects.", "Leave one of them out.")
+        if getattr(args, "kind", "room") == "object":
+            raise InputError("--proposer works with --kind room only: an object capture is not split "
+                             "along 2D boundaries.", "Leave --proposer out, or segment it as a room.")
         proposer = load_proposer(args.proposer)  # before any rendering: a bad name fails at once
     if not args.gt_depth:
         import torch
@@ -120,8 +137,14 @@ def cmd_segment(args: argparse.Namespace) -> int:
     base = SegmentConfig() if args.gt_depth else rendered_depth_config()
     cfg = dataclasses.replace(base, fusion=FusionConfig(voxel=args.voxel),
                               split=dataclasses.replace(base.split, enabled=not args.no_split))
-    print("Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
-    scene, times = segment(src, src.c2w[src.indices], cfg, proposer=proposer)
+    if getattr(args, "kind", "room") == "object":
+        from cloudstudio.segmentation.object_centric import segment_object_centric
+
+        print("Fusing depth, finding the main object and what it stands on...", file=sys.stderr, flush=True)
+        scene, times = segment_object_centric(src, src.c2w[src.indices])
+    else:
+        print("Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
+        scene, times = segment(src, src.c2w[src.indices], cfg, proposer=proposer)
     out = scene.save(project)
     for s in sorted(scene.segments.values(), key=lambda s: s.id):
         print(f"{s.id:4d}  {s.name}")

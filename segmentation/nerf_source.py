@@ -47,6 +47,22 @@ def ray_to_z_depth(distance: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return (np.asarray(distance, np.float64) * cos).astype(np.float32)
 
 
+def median_depth(z: np.ndarray, bad: np.ndarray, px: int) -> np.ndarray:
+    """z-depth (H,W) float32 replaced by its ``px`` x ``px`` median (odd; 0 or 1 = unchanged),
+    0 again where ``bad`` (H,W) bool. A briefly trained field's depth is speckled on plain
+    surfaces (single pixels metres off); a median keeps edges where a box filter would smear
+    them. OpenCV's float median supports 3 and 5 only, so larger sizes use 5."""
+    if px and px % 2 == 0:
+        raise ValueError(f"median size must be odd or 0, got {px}")
+    if px <= 1:
+        return z
+    import cv2
+
+    out = cv2.medianBlur(np.ascontiguousarray(z, np.float32), min(int(px), 5))
+    out[bad] = 0.0
+    return out
+
+
 class NerfDepthSource:
     """Depth and colour rendered from a trained model (see the module docstring).
 
@@ -59,9 +75,12 @@ class NerfDepthSource:
     def __init__(self, project_or_model, views: Sequence[int] | None = None, scale: float = 1.0,
                  max_views: int | None = None, min_accumulation: float = 0.5, max_depth: float | None = None,
                  cancel: threading.Event | None = None, on_view: Callable[[int, int], None] | None = None,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", median_px: int = 0) -> None:
         if not 0 < scale <= 4:
             raise ValueError(f"scale must be in (0, 4], got {scale}")
+        if median_px and median_px % 2 == 0:
+            raise ValueError(f"median_px must be odd or 0, got {median_px}")
+        self.median_px = int(median_px)
         self.model, self.scene = _load(project_or_model, device)
         if views is None:
             views = self.scene.train_indices or list(range(len(self.scene.c2w)))
@@ -97,6 +116,7 @@ class NerfDepthSource:
         if self.max_depth is not None:
             bad |= z > self.max_depth
         z[bad] = 0.0
+        z = median_depth(z, bad, self.median_px)
         rgb = (np.clip(out.rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
         return rgb, z, intr, c2w
 

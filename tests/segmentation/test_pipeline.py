@@ -143,3 +143,24 @@ def test_segment_command_gt_depth_and_untrained_project(rooms, capsys) -> None:
     assert args.func(args) == 0
     scene = PanopticScene.load(root)
     assert any(s.name == "floor" for s in scene.segments.values()) and "labels written" in capsys.readouterr().out
+
+
+def test_segment_command_kind_object(rooms, capsys) -> None:
+    """--kind object runs the object-centred method (sizes relative to the capture): on the
+    table-top room's ground-truth depth it finds a main object and saves labels that reopen."""
+    import argparse
+
+    from cloudstudio.io.errors import InputError
+    from cloudstudio.segmentation.cli_commands import add_parsers
+    from cloudstudio.segmentation.scene import PanopticScene
+
+    parser = argparse.ArgumentParser()
+    add_parsers(parser.add_subparsers())
+    root = rooms["room-table_top-0"]
+    args = parser.parse_args(["segment", str(root), "--gt-depth", "--kind", "object", "--max-views", "8"])
+    assert args.func(args) == 0
+    names = {s.name for s in PanopticScene.load(root).segments.values()}
+    assert "main_object" in names and "labels written" in capsys.readouterr().out
+    args = parser.parse_args(["segment", str(root), "--kind", "object", "--proposer", "x:f"])
+    with pytest.raises(InputError, match="--kind room only"):
+        args.func(args)
