@@ -301,6 +301,9 @@ def _cpu_fast() -> NerfactoConfig:
     All variants use the fused Adam step (nerf/optim.py). The result, `cloudstudio bench nerf
     --scene bench-room --preset cpu-fast --minutes 5` (load 2.5-4.7): 2035 steps, 29.21 dB / SSIM
     0.881 on the 20 held-out views, 8476 rays/s, peak RSS 1.45 GB (the placeholder: ~23.8 dB).
+    With the fused eval kernels and the bf16 colour head below (bench/results/
+    nerf-bench-room-cpu-fast-5min.json, load 3.0 -> 1.5): 3620 steps, 31.07 dB / SSIM 0.922,
+    12.7 K rays/s, peak RSS 674 MB.
 
     bf16 MLP heads (``field.mlp_bf16``, after the fused kernels; 2 torch threads, nice 19).
     Throughput: `python /tmp/p3b/bf16_ab.py 30`, one trainer, the modes alternating in turns of 2
