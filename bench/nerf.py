@@ -313,15 +313,15 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
                                                    dict(scene_overrides or {}))
     train, held = build_datasets(scene, train_idx, test_idx, scale)
     report_at = parse_report_at(getattr(args, "report_at", None))
-    if getattr(args, "max_test_views", None) is not None and args.max_test_views < 1:
-        raise InputError(f"--max-test-views {args.max_test_views}: at least one view must be scored.",
+    max_views = getattr(args, "max_test_views", None)
+    if max_views is not None and max_views < 1:
+        raise InputError(f"--max-test-views {max_views}: at least one view must be scored.",
                          "Pass a positive number, or leave it out to score every held-out view.")
     at_minutes: list[dict] = []
     load_before = _loadavg()
     trainer, summary, points, warm = train_ours(args.preset, train, held, args.minutes, args.max_steps,
                                                 args.device, scale, eval_rays, report_at=report_at,
-                                                at_minutes=at_minutes, max_views=getattr(args, "max_test_views", None))
-    max_views = getattr(args, "max_test_views", None)
+                                                at_minutes=at_minutes, max_views=max_views)
     scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk, max_views=max_views)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     intr = held.intrinsics[0]
