@@ -10,7 +10,8 @@ one progress line per rendered view on stderr; a synthetic scene folder (it hold
 instead fuse its ground-truth depth with --gt-depth. Labels are written to PROJECT/labels/.
 --proposer MODULE:FUNCTION plugs a user's own 2D model into the 2D-boundary split
 (segmentation.proposals). --kind object segments a capture of one object (segmentation.object_centric:
-the main object apart from its support, sizes relative to the capture) instead of a room.
+the main object apart from its support, sizes relative to the capture) instead of a room; the
+default --kind auto decides from the cameras and the scene points (segmentation.capture_kind).
 """
 
 from __future__ import annotations
@@ -30,10 +31,11 @@ def add_parsers(sub) -> None:
                        description="Fuse depth into a surface, find floor/walls/ceiling and objects, and "
                        "save labels that are the same in every view under PROJECT/labels/.")
     p.add_argument("project", help="trained project folder (or a synthetic scene folder with --gt-depth)")
-    p.add_argument("--kind", choices=("room", "object"), default="room",
+    p.add_argument("--kind", choices=("auto", "room", "object"), default="auto",
                    help="room: floor, walls, ceiling and furniture, in metres (a room walked through); "
                         "object: one object and what it stands on, sizes relative to the capture "
-                        "(a phone walked round a cup or a figurine; any scale). Default room")
+                        "(a phone walked round a cup or a figurine; any scale); auto (default): object "
+                        "when the cameras circle one point with the scene inside their ring, else room")
     p.add_argument("--gt-depth", action="store_true",
                    help="fuse the ground-truth depth of a synthetic scene folder instead of rendering")
     p.add_argument("--scale", type=float, default=None,
@@ -78,33 +80,57 @@ def add_bench_parser(bsub) -> None:
     r.set_defaults(func=cmd_bench_panoptic_real)
 
 
-def _source(args: argparse.Namespace, project: Path):
-    """The depth source `segment` fuses (see the module docstring)."""
-    import sys
+def resolve_kind(kind: str, project: Path):
+    """-> (kind "room"|"object", reason or None): ``kind`` itself unless it is "auto"
+    (segmentation.capture_kind decides from the cameras and the SfM points)."""
+    if kind != "auto":
+        return kind, None
+    from cloudstudio.segmentation.capture_kind import decide_for_project
 
+    d = decide_for_project(project)
+    return d.kind, d.reason
+
+
+def require_model(project: Path) -> None:
+    """InputError (what to do) unless ``project`` holds a trained radiance field."""
     from cloudstudio.io.errors import InputError
     from cloudstudio.nerf import checkpoint as ckpt
 
-    if args.gt_depth:
-        from cloudstudio.segmentation.fusion import SyntheticDepthSource
-
-        return SyntheticDepthSource(project, "train", max_views=args.max_views)
     if not ckpt.has_checkpoint(project / "model"):
         hint = (" or pass --gt-depth to fuse its ground-truth depth" if (project / "gt.json").is_file() else "")
         raise InputError(f"'{project}' has no trained radiance field (no checkpoint in {project / 'model'}).",
                          f"Train it first (cloudstudio train {project} --preset cpu-fast){hint}.")
+
+
+def make_source(project: Path, kind: str, gt_depth: bool = False, scale: float | None = None,
+                max_views: int | None = None, device: str = "cpu", on_view=None, cancel=None):
+    """The depth source `segment` (and the editor's Segment button) fuses for ``kind``."""
+    if gt_depth:
+        from cloudstudio.segmentation.fusion import SyntheticDepthSource
+
+        return SyntheticDepthSource(project, "train", max_views=max_views)
+    require_model(project)
     from cloudstudio.segmentation.nerf_source import NerfDepthSource
 
-    progress = lambda k, n: print(f"\rRendering depth: view {k}/{n}", end="\n" if k == n else "",
-                                  file=sys.stderr, flush=True)
-    if getattr(args, "kind", "room") == "object":
-        src = NerfDepthSource(project, scale=1.0, max_views=args.max_views or OBJECT_VIEWS, on_view=progress,
-                              device=args.device, median_px=OBJECT_MEDIAN_PX)
+    if kind == "object":
+        src = NerfDepthSource(project, scale=1.0, max_views=max_views or OBJECT_VIEWS, on_view=on_view,
+                              device=device, median_px=OBJECT_MEDIAN_PX, cancel=cancel)
         intr0 = src.scene.intrinsics[src.indices[0]]
-        src.scale = args.scale or min(1.0, (OBJECT_PIXELS / (intr0.width * intr0.height)) ** 0.5)
+        src.scale = scale or min(1.0, (OBJECT_PIXELS / (intr0.width * intr0.height)) ** 0.5)
         return src
-    return NerfDepthSource(project, scale=args.scale or DEFAULT_SCALE, max_views=args.max_views or DEFAULT_VIEWS,
-                           on_view=progress, device=args.device)
+    return NerfDepthSource(project, scale=scale or DEFAULT_SCALE, max_views=max_views or DEFAULT_VIEWS,
+                           on_view=on_view, device=device, cancel=cancel)
+
+
+def run_segment(src, kind: str, cfg=None, proposer=None):
+    """-> (PanopticScene, times) of ``src`` by the room or the object-centred pipeline."""
+    if kind == "object":
+        from cloudstudio.segmentation.object_centric import segment_object_centric
+
+        return segment_object_centric(src, src.c2w[src.indices])
+    from cloudstudio.segmentation.pipeline import segment
+
+    return segment(src, src.c2w[src.indices], cfg, proposer=proposer)
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
@@ -114,7 +140,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
     from cloudstudio.io.errors import InputError
     from cloudstudio.segmentation.fusion import FusionConfig
-    from cloudstudio.segmentation.pipeline import SegmentConfig, rendered_depth_config, segment
+    from cloudstudio.segmentation.pipeline import SegmentConfig, rendered_depth_config
 
     project = Path(args.project)
     proposer = None
@@ -124,7 +150,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
         if args.no_split:
             raise InputError("--proposer and --no-split contradict each other: the proposer's regions "
                              "are only used to split objects.", "Leave one of them out.")
-        if getattr(args, "kind", "room") == "object":
+        if getattr(args, "kind", "auto") == "object":
             raise InputError("--proposer works with --kind room only: an object capture is not split "
                              "along 2D boundaries.", "Leave --proposer out, or segment it as a room.")
         proposer = load_proposer(args.proposer)  # before any rendering: a bad name fails at once
@@ -133,18 +159,23 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(min(2, torch.get_num_threads()))  # leave the other cores alone
     t0 = time.perf_counter()
-    src = _source(args, project)
+    if not args.gt_depth:
+        require_model(project)  # before anything is read
+    kind, reason = resolve_kind(getattr(args, "kind", "auto"), project)
+    if reason:
+        print(f"Segmenting as {'one object' if kind == 'object' else 'a room'}: {reason}.", file=sys.stderr)
+    if kind == "object" and proposer is not None:
+        raise InputError("--proposer works with --kind room only, and this capture is one object: it is not "
+                         "split along 2D boundaries.", "Leave --proposer out, or pass --kind room.")
+    progress = lambda k, n: print(f"\rRendering depth: view {k}/{n}", end="\n" if k == n else "",
+                                  file=sys.stderr, flush=True)
+    src = make_source(project, kind, args.gt_depth, args.scale, args.max_views, args.device, progress)
     base = SegmentConfig() if args.gt_depth else rendered_depth_config()
     cfg = dataclasses.replace(base, fusion=FusionConfig(voxel=args.voxel),
                               split=dataclasses.replace(base.split, enabled=not args.no_split))
-    if getattr(args, "kind", "room") == "object":
-        from cloudstudio.segmentation.object_centric import segment_object_centric
-
-        print("Fusing depth, finding the main object and what it stands on...", file=sys.stderr, flush=True)
-        scene, times = segment_object_centric(src, src.c2w[src.indices])
-    else:
-        print("Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
-        scene, times = segment(src, src.c2w[src.indices], cfg, proposer=proposer)
+    print("Fusing depth, finding the main object and what it stands on..." if kind == "object" else
+          "Fusing depth, finding floor, walls and objects...", file=sys.stderr, flush=True)
+    scene, times = run_segment(src, kind, cfg, proposer)
     out = scene.save(project)
     for s in sorted(scene.segments.values(), key=lambda s: s.id):
         print(f"{s.id:4d}  {s.name}")

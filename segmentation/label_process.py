@@ -6,7 +6,9 @@ of its threads.
 
 Protocol (JSON lines on stdout, see io.child_process):
   ``{"event": "progress", "done": int, "total": int}`` views rendered so far;
-  ``{"event": "done", "path": str}`` the labels saved (PanopticScene.save) under PROJECT/labels;
+  ``{"event": "kind", "kind": "room"|"object", "reason": str}`` which pipeline runs (``--kind auto``,
+  the default, decides as `cloudstudio segment` does: segmentation.capture_kind);
+  ``{"event": "done", "path": str, "kind": str}`` the labels saved (PanopticScene.save) under PROJECT/labels;
   ``{"event": "cancelled"}`` after a ``cancel`` command (or the parent going away);
   ``{"event": "error", "user": bool, "what": str, "fix": str, "detail": str}``.
 Commands on stdin: ``cancel``. The labels are written only once complete (atomic), so a cancel
@@ -24,13 +26,13 @@ from pathlib import Path
 
 from cloudstudio.io.child_process import ChildProcess, error_fields, protocol_stream, start_command_reader
 
-EVENTS = ("progress", "done", "cancelled", "error")
+EVENTS = ("progress", "kind", "done", "cancelled", "error")
 
 
 def start(project: Path, log_path: Path, scale: float | None = None, max_views: int | None = None,
-          nice: int = 5) -> ChildProcess:
-    """Start labelling ``project`` (the segmentation's default views and scale unless given)."""
-    args = [str(project), "--nice", str(nice)]
+          nice: int = 5, kind: str = "auto") -> ChildProcess:
+    """Start labelling ``project`` (the segmentation's default views and scale for its kind unless given)."""
+    args = [str(project), "--nice", str(nice), "--kind", kind]
     if scale is not None:
         args += ["--scale", str(scale)]
     if max_views is not None:
@@ -47,11 +49,11 @@ def parse_event(line: str) -> dict:
 
 
 def child_main(argv: list[str] | None = None) -> int:
-    from cloudstudio.segmentation.cli_commands import DEFAULT_SCALE, DEFAULT_VIEWS
     parser = argparse.ArgumentParser(prog="python -m cloudstudio.segmentation.label_process")
     parser.add_argument("project")
-    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE)
-    parser.add_argument("--max-views", type=int, default=DEFAULT_VIEWS)
+    parser.add_argument("--kind", choices=("auto", "room", "object"), default="auto")
+    parser.add_argument("--scale", type=float, default=None)
+    parser.add_argument("--max-views", type=int, default=None)
     parser.add_argument("--nice", type=int, default=0)
     args = parser.parse_args(argv)
     if args.nice > 0 and hasattr(os, "nice"):
@@ -60,16 +62,19 @@ def child_main(argv: list[str] | None = None) -> int:
     cancel = threading.Event()
     start_command_reader(lambda cmd: cancel.set() if cmd in ("cancel", "eof") else None)
     try:
-        from cloudstudio.segmentation.nerf_source import NerfDepthSource
-        from cloudstudio.segmentation.pipeline import segment
+        from cloudstudio.segmentation.cli_commands import make_source, require_model, resolve_kind
         project = Path(args.project)
-        src = NerfDepthSource(project, scale=args.scale, max_views=args.max_views, cancel=cancel,
-                              on_view=lambda k, n: emit("progress", done=k, total=n))
-        scene, _times = segment(src, src.c2w[src.indices])
+        require_model(project)
+        kind, reason = resolve_kind(args.kind, project)
+        emit("kind", kind=kind, reason=reason or f"--kind {kind}")
+        src = make_source(project, kind, scale=args.scale, max_views=args.max_views, cancel=cancel,
+                          on_view=lambda k, n: emit("progress", done=k, total=n))
+        from cloudstudio.segmentation.cli_commands import run_segment
+        scene, _times = run_segment(src, kind)
         if cancel.is_set():
             emit("cancelled")
             return 0
-        emit("done", path=str(scene.save(project)))
+        emit("done", path=str(scene.save(project)), kind=kind)
         return 0
     except InterruptedError:
         emit("cancelled")

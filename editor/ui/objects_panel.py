@@ -6,7 +6,9 @@ toggles its selection (EditorState.selection); the checkbox hides or shows the s
 ``labels`` layer of the viewport (label points in their segment colours). Ctrl+click in the view
 picks: a 1x1 render of the field at the clicked pixel gives the distance along that ray, turned
 into z-depth for PanopticScene.pick; without a field, the nearest projected label point within a
-few pixels is taken. Edits are saved to PROJECT/labels at once. Main thread, except the pick
+few pixels is taken. "Find the objects" labels the project as a room, as one object apart from
+what it stands on, or (the default) as segmentation.capture_kind decides, by the choice beside it.
+Edits are saved to PROJECT/labels at once. Main thread, except the pick
 render and the save, which run in workers.
 """
 
@@ -19,6 +21,7 @@ from cloudstudio.editor.ui.widgets import Texts, o3d_image
 from open3d.visualization import gui
 
 MAX_ROWS = 24
+KINDS = ("auto", "room", "object")  # the capture-kind choice beside "Find the objects"
 PICK_RADIUS_PX = 6.0
 
 
@@ -64,7 +67,14 @@ class ObjectsPanel:
         edit.add_child(self.texts.button("panel.objects.merge", self.merge_selected))
         edit.add_child(self.texts.button("panel.objects.split", self.split_selected))
         self.widget.add_child(edit)
-        self.widget.add_child(self.texts.button("panel.objects.label", self.label))
+        row = gui.Horiz(0.3 * em)
+        row.add_child(self.texts.button("panel.objects.label", self.label))
+        self.kind = gui.Combobox()  # what was captured: KINDS[i] (segment --kind)
+        for key in ("panel.objects.kind_auto", "panel.objects.kind_room", "panel.objects.kind_object"):
+            self.kind.add_item("")
+            self.texts.bind(lambda t, i=self.kind.number_of_items - 1: self.kind.change_item(i, t), key)
+        row.add_child(self.kind)
+        self.widget.add_child(row)
         self.scene = None  # segmentation.scene.PanopticScene
         self.last_pick: int | None = None
         app.state.subscribe("selection", lambda ev: self._show())
@@ -96,7 +106,7 @@ class ObjectsPanel:
         if project is None or not ckpt.has_checkpoint(project / "model"):
             app.show_error(app.tr("panel.export.no_field"), app.tr("panel.export.no_field_fix"))
             return
-        app.start_job("stage.label", label_job(project),
+        app.start_job("stage.label", label_job(project, KINDS[self.kind.selected_index]),
                       lambda out: self.project_changed(project) if app.project == project else None)
 
     def _segments(self) -> list:

@@ -26,12 +26,15 @@ Thread affinity: the returned functions run on a JobRunner worker; the callbacks
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cloudstudio.editor.jobs import Bridge, Cancelled, JobContext
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -168,18 +171,20 @@ def ingest_job(source: Path, out: Path, max_frames: int = 150) -> Callable[[JobC
     return job
 
 
-def label_job(project: Path) -> Callable[[JobContext], Path]:
+def label_job(project: Path, kind: str = "auto") -> Callable[[JobContext], Path]:
     """A JobRunner job that labels a trained project (as `cloudstudio segment PROJECT`) in a child
     process (segmentation.label_process: its Open3D calls hold the GIL for seconds): depth
     rendered from the field over the segmentation's default views and scale, fused into a
-    PanopticScene, saved to PROJECT/labels. Cancel stops the process; the old labels stay."""
+    PanopticScene, saved to PROJECT/labels; a room, or one object apart from its support where
+    the cameras circle it (``kind`` "auto": segmentation.capture_kind), or as ``kind`` says ("room",
+"object"). Cancel stops the process; the old labels stay."""
     project = Path(project)
 
     def job(ctx: JobContext) -> Path:
         from cloudstudio.io.errors import UserError
         from cloudstudio.segmentation import label_process
         ctx.progress(0, None, "stage.label")
-        proc = label_process.start(project, project / "logs" / "label-process.log")
+        proc = label_process.start(project, project / "logs" / "label-process.log", kind=kind)
         outcome = None
         try:
             for line in proc.lines():
@@ -189,6 +194,8 @@ def label_job(project: Path) -> Callable[[JobContext], Path]:
                         ctx.progress(ev["done"], ev["total"], "stage.label")
                     except Cancelled:
                         proc.send("cancel")
+                elif ev["event"] == "kind":  # room or one object: the child decides (capture_kind)
+                    log.info("labelling %s as %s: %s", project, ev["kind"], ev["reason"])
                 else:
                     outcome = ev
         finally:

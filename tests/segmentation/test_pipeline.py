@@ -142,7 +142,9 @@ def test_segment_command_gt_depth_and_untrained_project(rooms, capsys) -> None:
     args = parser.parse_args(["segment", str(root), "--gt-depth", "--max-views", "6"])
     assert args.func(args) == 0
     scene = PanopticScene.load(root)
-    assert any(s.name == "floor" for s in scene.segments.values()) and "labels written" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert any(s.name == "floor" for s in scene.segments.values()) and "labels written" in captured.out
+    assert "Segmenting as a room: the cameras look at one point, but" in captured.err  # --kind auto
 
 
 def test_segment_command_kind_object(rooms, capsys) -> None:

@@ -104,10 +104,13 @@ def test_a_training_process_that_dies_becomes_a_user_error(tmp_path: Path, monke
     assert "exit code 3" in events[-1].error.what and "train-process.log" in events[-1].error.fix
 
 
-def test_label_job_labels_in_a_child_process_and_cancel_keeps_the_old_labels(scene: Path) -> None:
+def test_label_job_labels_in_a_child_process_and_cancel_keeps_the_old_labels(scene: Path, caplog) -> None:
     # the scene's 40-step model (the first test) is a poor field: labelling must still finish
     # cleanly (an empty or nearly empty scene), through the child process, with progress
     import json
+    import logging
+
+    caplog.set_level(logging.INFO, logger="cloudstudio.editor.ui.training")
 
     from cloudstudio.editor.jobs import JobProgress
     from cloudstudio.editor.ui.training import label_job
@@ -119,6 +122,17 @@ def test_label_job_labels_in_a_child_process_and_cancel_keeps_the_old_labels(sce
     labels = events[-1].result
     assert labels == scene / "labels" and (labels / "segments.json").is_file()
     assert any(isinstance(e, JobProgress) and e.progress.total for e in events)
+    # the default decides from the cameras and the points: the synthetic room is a room
+    assert "as room: the cameras look at one point, but" in caplog.text
+    # the choice beside the button: one object, by the object-centred method
+    events.clear()
+    runner.start("label", label_job(scene, "object"))
+    bridge.run_until(lambda: events and isinstance(events[-1], JobFinished | JobCancelled | JobFailed), 240)
+    assert isinstance(events[-1], JobFinished), events[-1]
+    assert "as object: --kind object" in caplog.text
+    events.clear()
+    runner.start("label", label_job(scene))
+    bridge.run_until(lambda: events and isinstance(events[-1], JobFinished | JobCancelled | JobFailed), 240)
     before = (labels / "segments.json").read_bytes()
     json.loads(before)
     events.clear()
