@@ -62,14 +62,13 @@ def child_main(argv: list[str] | None = None) -> int:
     cancel = threading.Event()
     start_command_reader(lambda cmd: cancel.set() if cmd in ("cancel", "eof") else None)
     try:
-        from cloudstudio.segmentation.cli_commands import make_source, require_model, resolve_kind
+        from cloudstudio.segmentation.cli_commands import make_source, require_model, resolve_kind, run_segment
         project = Path(args.project)
         require_model(project)
         kind, reason = resolve_kind(args.kind, project)
         emit("kind", kind=kind, reason=reason or f"--kind {kind}")
         src = make_source(project, kind, scale=args.scale, max_views=args.max_views, cancel=cancel,
                           on_view=lambda k, n: emit("progress", done=k, total=n))
-        from cloudstudio.segmentation.cli_commands import run_segment
         scene, _times = run_segment(src, kind)
         if cancel.is_set():
             emit("cancelled")
