@@ -176,8 +176,8 @@ def label_job(project: Path, kind: str = "auto") -> Callable[[JobContext], Path]
     process (segmentation.label_process: its Open3D calls hold the GIL for seconds): depth
     rendered from the field over the segmentation's default views and scale, fused into a
     PanopticScene, saved to PROJECT/labels; a room, or one object apart from its support where
-    the cameras circle it (``kind`` "auto": segmentation.capture_kind), or as ``kind`` says ("room",
-"object"). Cancel stops the process; the old labels stay."""
+    the cameras circle it (``kind`` "auto": segmentation.capture_kind), or as ``kind`` says
+    ("room", "object"). Cancel stops the process; the old labels stay."""
     project = Path(project)
 
     def job(ctx: JobContext) -> Path:
