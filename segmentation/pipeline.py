@@ -84,7 +84,7 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None =
     t["things"] = time.perf_counter()
     things = _split_things(things, cloud, rest, st.up, floor_h, views, config, proposer)
     ghost = absorb_ghosts([rest[th.indices] for th in things], cloud.points, cloud.colors, st.planes,
-                          st.plane_index, config.cleanup)
+                          st.plane_index, config.cleanup, views, cloud.voxel)
     for th, k in zip(things, ghost):
         if k is not None:  # stuff seen wrong (a floater at the floor): its points join the planes
             st.plane_index[rest[th.indices]] = k

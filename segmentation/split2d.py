@@ -91,20 +91,29 @@ def view_labels(points: np.ndarray, views: list, voxel: float, cfg: Split2DConfi
             regions = region_labels(rgb, cfg)
         else:
             regions = check_regions(proposer(rgb), rgb, proposer_name(proposer))
-        R, t = np.asarray(c2w)[:3, :3], np.asarray(c2w)[:3, 3]
-        cam = (points - t) @ R
-        z = cam[:, 2]
-        front = z > 1e-6
-        u = np.full(len(points), -1, np.int64)
-        v = np.full(len(points), -1, np.int64)
-        u[front] = np.floor(cam[front, 0] / z[front] * intr.fx + intr.cx).astype(np.int64)
-        v[front] = np.floor(cam[front, 1] / z[front] * intr.fy + intr.cy).astype(np.int64)
-        inside = front & (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
-        idx = np.flatnonzero(inside)
-        d = depth[v[idx], u[idx]]
-        seen = idx[(d > 0) & (np.abs(d - z[idx]) < cfg.visible_voxels * voxel)]
-        out[k, seen] = regions[v[seen], u[seen]]
+        seen, u, v = seen_pixels(points, depth, intr, c2w, cfg.visible_voxels * voxel)
+        out[k, seen] = regions[v, u]
     return out
+
+
+def seen_pixels(points: np.ndarray, depth: np.ndarray, intr, c2w: np.ndarray, tol: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points (N,3) world one view sees: (indices (K,), u (K,), v (K,) their pixels). A point
+    is seen where it projects inside the image and the view's z-depth ``depth`` (H,W) (0 = none)
+    there agrees with its own z within ``tol`` (world units): the occlusion test."""
+    R, t = np.asarray(c2w)[:3, :3], np.asarray(c2w)[:3, 3]
+    cam = (points - t) @ R
+    z = cam[:, 2]
+    front = z > 1e-6
+    u = np.full(len(points), -1, np.int64)
+    v = np.full(len(points), -1, np.int64)
+    u[front] = np.floor(cam[front, 0] / z[front] * intr.fx + intr.cx).astype(np.int64)
+    v[front] = np.floor(cam[front, 1] / z[front] * intr.fy + intr.cy).astype(np.int64)
+    inside = front & (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
+    idx = np.flatnonzero(inside)
+    d = depth[v[idx], u[idx]]
+    ok = (d > 0) & (np.abs(d - z[idx]) < tol)
+    return idx[ok], u[idx[ok]], v[idx[ok]]
 
 
 def _lab(colors: np.ndarray) -> np.ndarray:

@@ -16,7 +16,8 @@ Steps (each rule says why):
    footprint's edge);
 4. tiny components are dropped (what stands on a support may be smaller: ``min_piece_voxels``);
 5. class by rules measured on the synthetic furniture (io.synthetic_layouts): standing on
-   something (and under ``MAX_OBJECT_M`` long) -> object; tall and thin -> lamp; tall -> shelf; a top face covering most of the
+   something (and under ``MAX_OBJECT_M`` long) -> object; tall and thin -> lamp; tall -> shelf;
+   over a metre and slender (``POLE_MIN_M``, ``POLE_MAX_M``: a pole seen without its top) -> lamp; a top face covering most of the
    footprint's cells -> table; long -> sofa; knee-to-chest high -> chair; else object.
 """
 
@@ -31,6 +32,11 @@ TABLE, CHAIR, SOFA, SHELF, LAMP, OBJECT = 4, 5, 6, 7, 8, 9
 # side table parted from the sofa it touches keeps its top, its thin legs went to the sofa);
 # the objects standing on tables in io.synthetic_layouts are at most 0.25 m long
 MAX_OBJECT_M = 0.45
+# a slender thing standing this tall is a lamp's pole even when its top was never seen (the views
+# look down: a shade at eye height leaves every frame, room-touching-1's pole is seen to 1.25 m);
+# no other furniture of io.synthetic_layouts is both over 1 m high and under 0.3 m across (chair
+# backs end below 0.9 m, a chair is >= 0.4 m wide, a shelf 1 m)
+POLE_MIN_M, POLE_MAX_M = 1.0, 0.3
 
 
 @dataclass(frozen=True)
@@ -228,6 +234,8 @@ def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:
         return OBJECT
     if top > 1.3:
         return LAMP if long < 0.6 else SHELF
+    if top > POLE_MIN_M and long < POLE_MAX_M:
+        return LAMP
     if top < 0.35:
         return OBJECT
     # the top face is sought below the 97th percentile: a few stray points above a table top (a

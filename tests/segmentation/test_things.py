@@ -116,3 +116,19 @@ def test_a_side_table_with_stray_points_above_its_top_is_still_a_table() -> None
     up = np.zeros(len(chair), bool)
     up[:len(seat)] = True
     assert classify(chair, up, VOX) == CHAIR
+
+
+def test_a_pole_seen_without_its_top_is_a_lamp_a_chair_is_not() -> None:
+    """classify: a lamp's 3 cm pole seen from the floor to 1.25 m only (its shade above every
+    view's frame) with a little of its base -> lamp (under the 1.3 m of a whole lamp); a chair
+    whose back is a metre high stays a chair (it is 0.45 m across)."""
+    from cloudstudio.segmentation.things import CHAIR, LAMP, classify
+
+    pts = np.concatenate(_cylinder(0.0, 0.0, 0.015, 0.03, 1.22) + _cylinder(0.0, 0.0, 0.06, 0.0, 0.03))
+    assert classify(pts, np.zeros(len(pts), bool), VOX) == LAMP
+    seat = _grid(-0.22, 0.22, -0.22, 0.22, 0.45)
+    back = np.stack(np.meshgrid(np.arange(-0.22, 0.22, VOX / 2), [-0.22], np.arange(0.45, 1.05, VOX / 2)), -1).reshape(-1, 3)
+    chair = np.concatenate([seat, back])
+    up = np.zeros(len(chair), bool)
+    up[:len(seat)] = True
+    assert classify(chair, up, VOX) == CHAIR
