@@ -153,7 +153,7 @@ def split_cluster(idx: np.ndarray, points: np.ndarray, lab: np.ndarray, labels: 
     part = np.full(len(p), -1)
     for k, r in rep.items():
         part[comp == k] = r
-    part = _grow(part, pairs, p, voxel)
+    part = _grow(part, pairs, p, lab[idx, 1:])
     part = _absorb_small(part, pairs, max(cfg.min_part_voxels, cfg.min_part_fraction * len(p)))
     final = np.unique(part)
     rep = _join_similar(final, part, lab[idx], cfg.min_delta_e)  # the grown parts, once more
@@ -162,19 +162,44 @@ def split_cluster(idx: np.ndarray, points: np.ndarray, lab: np.ndarray, labels: 
     return [idx] if len(groups) < 2 else [idx[part == r] for r in groups]
 
 
-def _grow(part: np.ndarray, pairs: np.ndarray, p: np.ndarray, voxel: float) -> np.ndarray:
-    """Every unassigned point (-1) takes the part of the geodesically nearest assigned point
-    (over the neighbour links: across a gap in 3D, not through the air)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
+def _grow(part: np.ndarray, pairs: np.ndarray, p: np.ndarray, chroma: np.ndarray) -> np.ndarray:
+    """Every unassigned point (-1) joins a part by seeded region growing (Adams & Bischof 1994)
+    over the neighbour links ``pairs`` (E,2) (across a gap in 3D, not through the air): of all
+    the unassigned points next to a part, the one whose chroma ``chroma`` (N,2) (Lab a, b) is
+    nearest that part's mean joins it first. Growing by distance alone hands an object that the
+    2D boundaries eroded to a small seed (a side table with a checker top: 60 % of its pixels are
+    boundaries) to its neighbour up to half-way; its own colour keeps the neighbour out (the
+    neighbour's frontier stalls where the colour changes). Points linked to no part: nearest in
+    space."""
+    import heapq
 
-    seeds = np.flatnonzero(part >= 0)
-    w = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1) + 1e-9
-    g = coo_matrix((w, (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p))).tocsr()
-    dist, _, src = dijkstra(g, directed=False, indices=seeds, min_only=True, return_predecessors=True)
     out = part.copy()
-    reach = (part < 0) & (src >= 0)
-    out[reach] = part[src[reach]]
+    ids = np.unique(part[part >= 0])
+    if len(ids) == 0:
+        return out
+    cost = np.stack([np.linalg.norm(chroma - chroma[part == r].mean(0), axis=1) for r in ids], 1)  # (N,R)
+    col = {int(r): k for k, r in enumerate(ids)}
+    from scipy.sparse import coo_matrix
+
+    n = len(p)
+    adj = coo_matrix((np.ones(2 * len(pairs)), (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]])),
+                     shape=(n, n)).tocsr()
+    heap: list[tuple[float, int, int]] = []
+
+    def push_neighbours(i: int, r: int) -> None:
+        for j in adj.indices[adj.indptr[i]:adj.indptr[i + 1]]:
+            if out[j] < 0:
+                heapq.heappush(heap, (float(cost[j, col[r]]), int(j), r))
+
+    frontier = np.unique(pairs[(part[pairs[:, 0]] >= 0) != (part[pairs[:, 1]] >= 0)])
+    for i in frontier[part[frontier] >= 0]:
+        push_neighbours(int(i), int(part[i]))
+    while heap:
+        _, j, r = heapq.heappop(heap)
+        if out[j] >= 0:
+            continue
+        out[j] = r
+        push_neighbours(j, r)
     if (out < 0).any():  # not linked to any part at all (a loose crumb): nearest in space
         from scipy.spatial import cKDTree
 

@@ -68,3 +68,19 @@ def test_disabled_or_without_views_returns_the_clusters() -> None:
     out = split_by_2d_boundaries(c, pts, np.zeros_like(pts), _views(lambda x, y: np.zeros(x.shape + (3,), np.uint8)),
                                  VOXEL, Split2DConfig(enabled=False))
     assert len(out) == 1
+
+
+def test_growth_follows_colour_not_distance_to_the_seed() -> None:
+    """A row of points: 0-59 purple (a sofa; 0-39 seeded), 60-99 red (a side table seeded only at
+    its far end, 90-99, as when 2D boundaries erode a textured top). Growing by distance would
+    hand 60-64 to the sofa; by colour every red point joins the table, every purple one the sofa."""
+    from cloudstudio.segmentation.split2d import _grow
+
+    p = np.stack([np.arange(100) * 0.01, np.zeros(100), np.zeros(100)], 1)
+    pairs = np.stack([np.arange(99), np.arange(1, 100)], 1)
+    rng = np.random.default_rng(0)
+    chroma = np.where(np.arange(100)[:, None] < 60, (40.0, -30.0), (50.0, 30.0)) + rng.normal(0, 5, (100, 2))
+    part = np.full(100, -1)
+    part[:40], part[90:] = 0, 1
+    out = _grow(part, pairs, p, chroma)
+    np.testing.assert_array_equal(out, np.where(np.arange(100) < 60, 0, 1))
