@@ -211,14 +211,16 @@ def _split_on_supports(g: np.ndarray, local: np.ndarray, facing_up: np.ndarray, 
 def _base(piece: np.ndarray, rest: np.ndarray, local: np.ndarray, facing_up: np.ndarray, zs: float,
           voxel: float) -> np.ndarray:
     """Points of ``rest`` forming the bottom of ``piece`` (its sides in the slab's height band,
-    not the up-facing support itself) under the piece's footprint grown by one voxel."""
+    not the up-facing support itself) under the piece's own footprint cells. Not grown: the
+    support's surface right round the piece has normals tilted by the concave corner (TSDF), so
+    a footprint grown by one cell took a skirt of the table top (room-touching-1's cup: 14 of its
+    106 points, up to 3 cm beyond its rim; object IoU 0.65 -> 0.75 without it)."""
     band = rest[(local[rest, 2] > zs - 2 * voxel) & (local[rest, 2] <= zs + voxel) & ~facing_up[rest]]
     if len(band) == 0:
         return band
     cells = {tuple(c) for c in np.floor(local[piece, :2] / voxel).astype(int)}
-    grown = {(x + dx, y + dy) for x, y in cells for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
     bc = np.floor(local[band, :2] / voxel).astype(int)
-    return band[np.fromiter(((x, y) in grown for x, y in bc), bool, len(bc))]
+    return band[np.fromiter(((x, y) in cells for x, y in bc), bool, len(bc))]
 
 
 def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:
