@@ -52,6 +52,8 @@ class Split2DConfig:
     min_part_voxels: int = 150
     min_part_fraction: float = 0.08
     min_delta_e: float = 14.0      # Lab chroma distance (a, b) between two objects' mean colours
+    max_hue_deg: float = 8.0       # ... or their hue angles differ by less (same_material)
+    min_chroma: float = 10.0       # ... when both are this saturated
     boundary_px: int = 1            # pixels this close to a region boundary count as "different"
 
 
@@ -149,14 +151,14 @@ def split_cluster(idx: np.ndarray, points: np.ndarray, lab: np.ndarray, labels: 
     seeds = np.flatnonzero(np.bincount(comp) >= cfg.min_seed_voxels)
     if len(seeds) < 2:
         return [idx]
-    rep = _join_similar(seeds, comp, lab[idx], cfg.min_delta_e)
+    rep = _join_similar(seeds, comp, lab[idx], cfg.min_delta_e, cfg.max_hue_deg, cfg.min_chroma)
     part = np.full(len(p), -1)
     for k, r in rep.items():
         part[comp == k] = r
     part = _grow(part, pairs, p, lab[idx, 1:])
     part = _absorb_small(part, pairs, max(cfg.min_part_voxels, cfg.min_part_fraction * len(p)))
     final = np.unique(part)
-    rep = _join_similar(final, part, lab[idx], cfg.min_delta_e)  # the grown parts, once more
+    rep = _join_similar(final, part, lab[idx], cfg.min_delta_e, cfg.max_hue_deg, cfg.min_chroma)  # the grown parts, once more
     part = np.vectorize(rep.get)(part) if len(final) > 1 else part
     groups = np.unique(part)
     return [idx] if len(groups) < 2 else [idx[part == r] for r in groups]
@@ -234,15 +236,30 @@ def _components(n: int, edges: np.ndarray) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def _join_similar(big: np.ndarray, comp: np.ndarray, lab: np.ndarray, min_delta_e: float) -> dict[int, int]:
-    """{component: representative}: parts whose mean chroma (Lab a, b: shading changes L, not
-    the material's hue) differ by < min_delta_e are one part (greedy, largest first)."""
+def same_material(a: np.ndarray, b: np.ndarray, min_delta_e: float, max_hue_deg: float, min_chroma: float) -> bool:
+    """Two mean chromas (Lab a, b) (2,) of one material: nearer than ``min_delta_e``, or of one hue
+    (angles within ``max_hue_deg``) when both are saturated enough (> ``min_chroma``) to have one.
+    Shading and the paint of an object's parts change the chroma's length, not its angle: the
+    base of room-touching-0's lamp (chroma 40) and its pole (24) differ by 17 in (a, b) but by
+    4 deg in hue; a sofa and the side table touching it differ by 170 deg."""
+    if np.linalg.norm(a - b) < min_delta_e:
+        return True
+    if min(np.linalg.norm(a), np.linalg.norm(b)) <= min_chroma:
+        return False
+    turn = np.degrees(np.arctan2(a[1], a[0]) - np.arctan2(b[1], b[0]))
+    return abs((turn + 180) % 360 - 180) < max_hue_deg
+
+
+def _join_similar(big: np.ndarray, comp: np.ndarray, lab: np.ndarray, min_delta_e: float,
+                  max_hue_deg: float = 0.0, min_chroma: float = np.inf) -> dict[int, int]:
+    """{component: representative}: parts of one material (same_material of their mean chromas,
+    Lab a, b: shading changes L, not the material's hue) are one part (greedy, largest first)."""
     means = {int(k): lab[comp == k, 1:].mean(0) for k in big}
     order = sorted(means, key=lambda k: -(comp == k).sum())
     rep: dict[int, int] = {}
     reps: list[int] = []
     for k in order:
-        near = [r for r in reps if np.linalg.norm(means[k] - means[r]) < min_delta_e]
+        near = [r for r in reps if same_material(means[k], means[r], min_delta_e, max_hue_deg, min_chroma)]
         rep[k] = near[0] if near else k
         if not near:
             reps.append(k)

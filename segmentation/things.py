@@ -110,11 +110,11 @@ def segment_things(points: np.ndarray, normals: np.ndarray, up: np.ndarray, floo
     out: list[tuple[np.ndarray, int]] = []
     piece_min = cfg.min_voxels if cfg.min_piece_voxels is None else cfg.min_piece_voxels
     for g in groups:
-        parts = _split_on_supports(g, local, facing_up, voxel, cfg)
-        out += [(parts[0], cfg.min_voxels)] + [(q, piece_min) for q in parts[1:]]
+        parts, feet = _split_on_supports(g, local, facing_up, voxel, cfg)
+        out += [(parts[0], cfg.min_voxels, parts[0][:0])] + [(q, piece_min, f) for q, f in zip(parts[1:], feet)]
     things = []
-    for g, min_vox in out:
-        if len(np.unique(cells[g], axis=0)) < min_vox:
+    for g, min_vox, foot in out:
+        if len(np.unique(cells[np.concatenate([g, foot])], axis=0)) < min_vox:
             continue
         z = local[g, 2]
         things.append(Thing(g, classify(local[g], facing_up[g], voxel), float(z.min()), float(z.max())))
@@ -168,18 +168,19 @@ def _footprint(xy_cells: np.ndarray, lo: np.ndarray, shape: tuple[int, int]) -> 
 
 
 def _split_on_supports(g: np.ndarray, local: np.ndarray, facing_up: np.ndarray, voxel: float,
-                       cfg: ThingsConfig) -> list[np.ndarray]:
-    """Split off low parts standing inside a large up-facing slab's footprint (rule 3)."""
+                       cfg: ThingsConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Split off low parts standing inside a large up-facing slab's footprint (rule 3):
+    -> ([rest, piece, ...], [foot of each piece]) (index arrays; the feet stay in rest, see _base)."""
     from scipy import ndimage
 
     up_pts = g[facing_up[g]]
     if len(up_pts) == 0:
-        return [g]
+        return [g], []
     bins = np.floor(local[up_pts, 2] / voxel).astype(int)
     cells_xy = np.floor(local[g, :2] / voxel).astype(int)
     lo = cells_xy.min(0) - 3
     shape = tuple(cells_xy.max(0) - lo + 4)
-    pieces, rest = [], g
+    pieces, feet, rest = [], [], g
     for b in np.unique(bins):
         slab = up_pts[bins == b]
         foot = _footprint(np.floor(local[slab, :2] / voxel).astype(int), lo, shape)
@@ -200,27 +201,34 @@ def _split_on_supports(g: np.ndarray, local: np.ndarray, facing_up: np.ndarray, 
             xy = xy[np.all((xy >= 0) & (xy < shape), axis=1)]
             inside = foot[tuple(xy.T)].mean() if len(xy) else 0.0
             if inside >= cfg.inside_fraction and core[tuple(xy.T)].mean() > 0.5:  # inside, off the edge
-                c = np.concatenate([c, _base(c, rest, local, facing_up, zs, voxel)])
+                own, ring = _base(c, rest, local, facing_up, zs, voxel)
+                c = np.concatenate([c, own])
                 pieces.append(c)
+                feet.append(ring)
                 taken.append(c)
         if taken:
             rest = np.setdiff1d(rest, np.concatenate(taken))
-    return [rest] + pieces
+    return [rest] + pieces, feet
 
 
 def _base(piece: np.ndarray, rest: np.ndarray, local: np.ndarray, facing_up: np.ndarray, zs: float,
-          voxel: float) -> np.ndarray:
-    """Points of ``rest`` forming the bottom of ``piece`` (its sides in the slab's height band,
-    not the up-facing support itself) under the piece's own footprint cells. Not grown: the
-    support's surface right round the piece has normals tilted by the concave corner (TSDF), so
-    a footprint grown by one cell took a skirt of the table top (room-touching-1's cup: 14 of its
-    106 points, up to 3 cm beyond its rim; object IoU 0.65 -> 0.75 without it)."""
+          voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """(own, foot): points of ``rest`` in the slab's height band that are not the up-facing support
+    itself, under the piece's own footprint cells (its bottom: they join it) and in the ring of
+    cells round them (its foot). The foot is the support's surface bent up by the concave corner
+    (TSDF; normals tilted ~30 deg from up): given to the piece it was a skirt of the table top
+    (room-touching-1's cup: 14 of its 106 points, up to 3 cm beyond its rim, object IoU 0.69 ->
+    0.81 without it), but it does show where something stands, so it counts towards the piece's
+    size (a cup of 27 voxels at 2.8 cm in room-living-0 meets the 30-voxel minimum with it)."""
     band = rest[(local[rest, 2] > zs - 2 * voxel) & (local[rest, 2] <= zs + voxel) & ~facing_up[rest]]
     if len(band) == 0:
-        return band
+        return band, band
     cells = {tuple(c) for c in np.floor(local[piece, :2] / voxel).astype(int)}
-    bc = np.floor(local[band, :2] / voxel).astype(int)
-    return band[np.fromiter(((x, y) in cells for x, y in bc), bool, len(bc))]
+    grown = {(x + dx, y + dy) for x, y in cells for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+    bc = [tuple(c) for c in np.floor(local[band, :2] / voxel).astype(int)]
+    own = np.fromiter((c in cells for c in bc), bool, len(bc))
+    ring = np.fromiter((c in grown for c in bc), bool, len(bc)) & ~own
+    return band[own], band[ring]
 
 
 def classify(local: np.ndarray, facing_up: np.ndarray, voxel: float) -> int:

@@ -84,3 +84,18 @@ def test_growth_follows_colour_not_distance_to_the_seed() -> None:
     part[:40], part[90:] = 0, 1
     out = _grow(part, pairs, p, chroma)
     np.testing.assert_array_equal(out, np.where(np.arange(100) < 60, 0, 1))
+
+
+def test_one_hue_of_different_saturation_is_one_material() -> None:
+    """same_material: a lamp's base and pole (one hue, chroma 45 vs 22: 22 apart in a, b) are one
+    material; a purple sofa and a green table are not, nor two saturated colours 20 deg apart;
+    greys too pale to have a hue fall back to the (a, b) distance."""
+    from cloudstudio.segmentation.split2d import same_material
+
+    kw = dict(min_delta_e=14.0, max_hue_deg=8.0, min_chroma=10.0)
+    assert same_material(np.array([40.0, -20.0]), np.array([20.0, -10.0]), **kw)
+    assert not same_material(np.array([20.8, -9.4]), np.array([-14.4, 2.7]), **kw)
+    a, b = np.radians(0.0), np.radians(20.0)
+    assert not same_material(50 * np.array([np.cos(a), np.sin(a)]), 50 * np.array([np.cos(b), np.sin(b)]), **kw)
+    assert same_material(np.array([5.0, 0.0]), np.array([0.0, 5.0]), **kw)
+    assert not same_material(np.array([8.0, 0.0]), np.array([30.0, 0.0]), **kw)

@@ -137,12 +137,13 @@ def test_a_pole_seen_without_its_top_is_a_lamp_a_chair_is_not() -> None:
 def test_a_cup_takes_no_skirt_of_the_table_top_round_it() -> None:
     """The table top's points in a ring 0.5-2.5 cm beyond the cup's rim have normals tilted 45 deg
     (what a TSDF gives at the concave corner): they are no longer "up" but are the table, not the
-    cup's bottom; only those that share a footprint cell with the cup's own wall may go with it."""
+    cup's bottom; only those that share a footprint cell with the cup's own wall may go with it.
+    The ring still counts towards the cup's size: its own 64 cells are under the 75 asked for."""
     pts, normals, cup = _room()
     r = np.linalg.norm(pts[:, :2], axis=1)
     ring = np.flatnonzero((np.abs(pts[:, 2] - 0.75) < 1e-9) & (r > 0.04) & (r < 0.06))
     normals[ring] = [0.7071, 0, 0.7071]
-    kept = segment_things(pts, normals, np.array([0.0, 0, 1]), 0.0, VOX, ThingsConfig(min_voxels=120, min_piece_voxels=30))
+    kept = segment_things(pts, normals, np.array([0.0, 0, 1]), 0.0, VOX, ThingsConfig(min_voxels=120, min_piece_voxels=75))
     obj = next(t for t in kept if t.cls == OBJECT)
     assert np.isin(cup, obj.indices).mean() > 0.95
     assert np.isin(ring, obj.indices).mean() < 0.5
