@@ -17,10 +17,12 @@ Method:
    see both ends and fewer than ``cut_fraction`` of those put them in different regions (a link
    no view vouches for, such as the hidden contact between two pieces of furniture, links
    nothing: it would leak one part into the other);
-4. the connected components of the links are the candidate parts; parts smaller than
-   ``min_part_voxels`` / ``min_part_fraction`` go to the nearest large part; two large parts whose
-   mean colours (CIE Lab of the fused surface) differ by less than ``min_delta_e`` are joined again
-   (same material: a split there would be texture, not two objects).
+4. the connected components of the links are the seeds of the parts; the points the links left
+   out join a neighbouring part by colour (seeded region growing over the neighbour links);
+   parts smaller than ``min_part_voxels`` / ``min_part_fraction`` go to the neighbouring part
+   they share most links with; two large parts whose mean colours (CIE Lab of the fused surface)
+   differ by less than ``min_delta_e``, or share one hue (``max_hue_deg``), are joined again
+   (same material: a split there would be texture or shading, not two objects).
 
 Inputs: points (N,3) world, colours (N,3) in [0,1], the cluster index arrays, views
 (rgb uint8 (H,W,3), z-depth (H,W) float32 0 = none, Intrinsics, c2w (4,4) OpenCV axes). Output: a
