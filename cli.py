@@ -203,6 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_hashgrid_bench(bsub)
     from cloudstudio.bench.nerf import add_parser as add_nerf_bench
     add_nerf_bench(bsub)
+    from cloudstudio.bench.nerf_lockstep import add_parser as add_lockstep_bench
+    add_lockstep_bench(bsub)
     from cloudstudio.nerf.cli_commands import add_parsers as add_nerf
     add_nerf(sub)
     from cloudstudio.segmentation.cli_commands import add_bench_parser as add_panoptic_bench

@@ -33,6 +33,9 @@ class HashGridConfig:
     log2_hashmap_size: int = 19
     base_res: int = 16
     max_res: int = 2048
+    # False: every level hashed, as nerfstudio's torch HashEncoding (bench nerf-lockstep needs
+    # its exact table layout); True: coarse levels that fit the table are indexed densely
+    dense_coarse_levels: bool = True
 
 
 @dataclass
@@ -55,6 +58,11 @@ class FieldConfig:
     # float32 for the renderer; hash grid, SH and proposal MLPs stay float32). CPU only: other
     # devices ignore it. Off in nerfacto; cpu-fast's choice is measured in _cpu_fast's docstring.
     mlp_bf16: tuple[Literal["density", "color"], ...] = ()
+    # "unit": SH of the unit view direction (tcnn's basis, what nerfacto means). "nerfstudio-torch":
+    # what nerfstudio 1.1.5's torch implementation computes instead, SH of (d + 1) / 2 (the shift
+    # tcnn undoes internally, the torch path does not) in a basis whose odd components have the
+    # opposite sign; only for bench nerf-lockstep, which must reproduce that path exactly
+    sh_input: Literal["unit", "nerfstudio-torch"] = "unit"
 
 
 MLP_BF16_HEADS = ("density", "color")
@@ -72,6 +80,7 @@ class ProposalNetConfig:
     num_layers: int = 2
     hidden_dim: int = 16
     use_linear: bool = False
+    dense_coarse_levels: bool = True  # as HashGridConfig's
 
 
 def _default_proposal_nets() -> tuple[ProposalNetConfig, ...]:

@@ -6,7 +6,8 @@ Positions x in [0, 1]^3 (values outside are clamped). Level l has resolution
 N_l = floor(base_res * b**l) with b = exp((ln max_res - ln base_res) / (num_levels - 1)), as
 nerfstudio's torch HashEncoding. The level's lattice has (N_l + 1)^3 vertices. A level whose
 lattice fits the table ((N_l + 1)^3 <= 2^log2_hashmap_size) is indexed DENSELY
-(i + j (N+1) + k (N+1)^2: no collisions, and a smaller table slice); finer levels are HASHED with
+(i + j (N+1) + k (N+1)^2: no collisions, and a smaller table slice; ``dense_coarse_levels=False``
+hashes every level, nerfstudio's torch layout: level l owns rows [l T, (l+1) T)); finer levels are HASHED with
 instant-ngp's primes, (i * 1) xor (j * 2654435761) xor (k * 805459861) mod 2^log2 (int64 products
 keep the low 32 bits of tcnn's uint32 arithmetic, so for a power-of-two table the index is
 tcnn's). Features are trilinearly interpolated from the 8 corners; the output is
@@ -57,7 +58,7 @@ class HashGridEncoding(nn.Module):
 
     def __init__(self, num_levels: int = 16, features_per_level: int = 2, log2_hashmap_size: int = 19,
                  base_res: int = 16, max_res: int = 2048, init_scale: float = 1e-4,
-                 backend: str = "auto") -> None:
+                 backend: str = "auto", dense_coarse_levels: bool = True) -> None:
         super().__init__()
         if backend not in BACKENDS:
             raise ValueError(f"hash grid backend must be one of {BACKENDS}, got {backend!r}")
@@ -66,7 +67,7 @@ class HashGridEncoding(nn.Module):
         self.features_per_level = features_per_level
         self.table_size = 2**log2_hashmap_size
         resolutions = level_resolutions(num_levels, base_res, max_res)
-        dense = [(n + 1) ** 3 <= self.table_size for n in resolutions]
+        dense = [dense_coarse_levels and (n + 1) ** 3 <= self.table_size for n in resolutions]
         sizes = [(n + 1) ** 3 if d else self.table_size for n, d in zip(resolutions, dense)]
         offsets = [0]
         for s in sizes[:-1]:
@@ -160,6 +161,15 @@ def hash_grid_reference(enc: HashGridEncoding, x: torch.Tensor) -> torch.Tensor:
                     acc = acc + (wx * wy * wz)[:, None] * enc.table[enc.level_offsets[lvl] + row]
         outs.append(acc)
     return torch.cat(outs, dim=-1)
+
+
+def sh_encode_nerfstudio_torch(directions: torch.Tensor, degree: int = 4) -> torch.Tensor:
+    """What nerfstudio 1.1.5's torch SHEncoding returns for unit ``directions`` (..., 3): its basis
+    evaluated at (d + 1) / 2 (nerfacto shifts directions for tcnn, which shifts them back; the
+    torch path does not), equal to ``sh_encode`` there with every odd component negated (measured
+    against nerfstudio on random inputs). For bench nerf-lockstep only (FieldConfig.sh_input)."""
+    signs = torch.tensor([1.0, -1.0] * 8, dtype=directions.dtype, device=directions.device)[:degree**2]
+    return sh_encode((directions + 1.0) / 2.0, degree) * signs
 
 
 def sh_encode(directions: torch.Tensor, degree: int = 4) -> torch.Tensor:

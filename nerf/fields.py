@@ -22,7 +22,7 @@ from cloudstudio.nerf import raykernels
 from cloudstudio.nerf.activations import trunc_exp
 from cloudstudio.nerf.config import MLP_BF16_HEADS, FieldConfig, ProposalNetConfig
 from cloudstudio.nerf.contraction import contract, to_unit_cube
-from cloudstudio.nerf.encodings import HashGridEncoding, sh_encode
+from cloudstudio.nerf.encodings import HashGridEncoding, sh_encode, sh_encode_nerfstudio_torch
 
 
 def mlp(in_dim: int, out_dim: int, hidden_dim: int, num_layers: int) -> nn.Sequential:
@@ -121,7 +121,11 @@ class NerfactoField(nn.Module):
         self.cfg = cfg
         g = cfg.grid
         self.spatial = _Spatial(contraction, aabb)
-        self.encoding = HashGridEncoding(g.num_levels, g.features_per_level, g.log2_hashmap_size, g.base_res, g.max_res)
+        self.encoding = HashGridEncoding(g.num_levels, g.features_per_level, g.log2_hashmap_size, g.base_res, g.max_res,
+                                         dense_coarse_levels=g.dense_coarse_levels)
+        if cfg.sh_input not in ("unit", "nerfstudio-torch"):
+            raise ValueError(f"sh_input must be 'unit' or 'nerfstudio-torch', got {cfg.sh_input!r}")
+        self._sh = sh_encode if cfg.sh_input == "unit" else sh_encode_nerfstudio_torch
         self.mlp_base = mlp(self.encoding.out_dim, 1 + cfg.geo_feat_dim, cfg.hidden_dim, cfg.num_layers)
         self.appearance_dim = cfg.appearance_embed_dim if cfg.use_appearance_embedding else 0
         self.embedding_appearance = nn.Embedding(max(num_images, 1), self.appearance_dim) if self.appearance_dim else None
@@ -161,7 +165,7 @@ class NerfactoField(nn.Module):
     def color(self, directions: torch.Tensor, geo: torch.Tensor, camera_indices: torch.Tensor | None) -> torch.Tensor:
         """RGB (..., 3) in [0,1]; directions unit (..., 3); camera_indices broadcast to (...)."""
         lead = directions.shape[:-1]
-        d = sh_encode(directions.reshape(-1, 3), self.cfg.sh_degree)
+        d = self._sh(directions.reshape(-1, 3), self.cfg.sh_degree)
         parts = [d, geo.reshape(-1, self.cfg.geo_feat_dim)]
         cams = None if camera_indices is None else camera_indices.expand(lead)
         app = self._appearance(cams, d.shape[0], d)
@@ -185,7 +189,7 @@ class ProposalDensityField(nn.Module):
         self.average_init_density = average_init_density
         self.spatial = _Spatial(contraction, aabb)
         self.encoding = HashGridEncoding(cfg.num_levels, cfg.features_per_level, cfg.log2_hashmap_size,
-                                         cfg.base_res, cfg.max_res)
+                                         cfg.base_res, cfg.max_res, dense_coarse_levels=cfg.dense_coarse_levels)
         if cfg.use_linear:
             self.net = nn.Linear(self.encoding.out_dim, 1)
         else:

@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from cloudstudio.nerf.encodings import HashGridEncoding, hash_grid_reference, level_resolutions, sh_encode
+from cloudstudio.nerf.encodings import (HashGridEncoding, hash_grid_reference, level_resolutions, sh_encode,
+                                        sh_encode_nerfstudio_torch)
 
 
 def _grid(**kw) -> HashGridEncoding:
@@ -32,6 +33,19 @@ def test_dense_and_hashed_levels_are_chosen_by_table_size() -> None:
         assert size == ((n + 1) ** 3 if dense else 2**19)
     assert enc.dense_levels[0] and not enc.dense_levels[-1]
     assert enc.table.shape == (sum(enc.level_sizes), 2)
+
+
+def test_all_levels_hashed_is_nerfstudios_torch_layout() -> None:
+    enc = _grid(num_levels=4, features_per_level=2, log2_hashmap_size=10, base_res=4, max_res=32,
+                dense_coarse_levels=False)
+    assert enc.dense_levels == [False] * 4  # level 0 (N = 4, 125 vertices) would fit 1024 densely
+    assert enc.level_offsets == [0, 1024, 2048, 3072] and enc.table.shape == (4096, 2)
+    # a coarse vertex's row is its primes hash in its level's block (nerfstudio: hash + l * T)
+    idx = enc.corner_indices(torch.tensor([[[1, 2, 3]] * 4]))[0, :, 0]
+    h = (1 ^ (2 * 2654435761) ^ (3 * 805459861)) % 1024
+    assert idx.tolist() == [h, 1024 + h, 2048 + h, 3072 + h]
+    x = torch.rand(50, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    torch.testing.assert_close(enc(x), hash_grid_reference(enc, x))
 
 
 @pytest.mark.parametrize("n_points,levels,log2,base,top", [
@@ -90,6 +104,16 @@ def test_sh_constant_band_and_count() -> None:
     # band 1 at d = +z: Y_1^0 = sqrt(3 / (4 pi)) = 0.48860251, the others 0
     torch.testing.assert_close(sh_encode(torch.tensor([[0.0, 0.0, 1.0]]), 2)[0],
                                torch.tensor([0.28209479, 0.0, 0.48860251, 0.0]))
+
+
+def test_nerfstudio_torch_sh_known_values() -> None:
+    # nerfstudio 1.1.5's torch path: its basis (Y1 = +0.4886 y, +0.4886 z, +0.4886 x, ...) at
+    # (d + 1) / 2; d = -z -> (0.5, 0.5, 0)
+    torch.testing.assert_close(sh_encode_nerfstudio_torch(torch.tensor([[0.0, 0.0, -1.0]]), 2)[0],
+                               torch.tensor([0.28209479, 0.24430126, 0.0, 0.24430126]))
+    # band 2 at d = +x -> (1, 0.5, 0.5): 1.0925 x y, 1.0925 y z, 0.3154 (3 z^2 - 1), 1.0925 x z, 0.5463 (x^2 - y^2)
+    band2 = sh_encode_nerfstudio_torch(torch.tensor([[1.0, 0.0, 0.0]]), 3)[0, 4:]
+    torch.testing.assert_close(band2, torch.tensor([0.54627422, 0.27313711, -0.07884789, 0.54627422, 0.40970566]))
 
 
 def test_sh_is_orthonormal_on_the_sphere() -> None:

@@ -66,7 +66,9 @@ GRIDS = [dict(num_levels=2, features_per_level=2, log2_hashmap_size=8, base_res=
          dict(num_levels=4, features_per_level=2, log2_hashmap_size=10, base_res=4, max_res=32),
          dict(num_levels=6, features_per_level=1, log2_hashmap_size=12, base_res=8, max_res=128),
          dict(num_levels=3, features_per_level=4, log2_hashmap_size=6, base_res=16, max_res=64),  # all hashed
-         dict(num_levels=3, features_per_level=3, log2_hashmap_size=9, base_res=4, max_res=40)]  # runtime F
+         dict(num_levels=3, features_per_level=3, log2_hashmap_size=9, base_res=4, max_res=40),   # runtime F
+         dict(num_levels=4, features_per_level=2, log2_hashmap_size=10, base_res=4, max_res=32,
+              dense_coarse_levels=False)]  # coarse levels hashed too (nerfstudio's torch layout)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
