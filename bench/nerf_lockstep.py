@@ -263,7 +263,6 @@ def _worker(spec_path: str) -> None:
         r = plain_rand(*shape, generator=gen, **kw)
         return r if dev is None else r.to(dev)
 
-    torch.rand = rand
     mc = method_configs["nerfacto"].pipeline.model
     mc.implementation, mc.camera_optimizer.mode = "torch", "off"
     mc.near_plane, mc.far_plane = float(B["near"]), float(B["far"])
@@ -271,6 +270,10 @@ def _worker(spec_path: str) -> None:
     model = mc.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])),
                      num_train_data=int(B["num_images"]), metadata={}, device="cpu", grad_scaler=None)
     model.train()
+    # only now: nerfstudio draws its hash tables with torch.rand too, and they must be the ones
+    # ns-train's seed gives (drawn from another generator, the same nerfstudio on the same cup
+    # batches reached 17.51 dB instead of 18.71 at step 104: the init draw alone moves it that much)
+    torch.rand = rand
     tmp = out / "init.pt.tmp"
     torch.save({k: v.detach().clone() for k, v in model.state_dict().items()}, tmp)
     tmp.rename(out / "init.pt")
