@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import subprocess
 import sys
 import time
@@ -129,12 +128,15 @@ def load_nerfstudio_init(model, state: dict) -> None:
 
 
 def psnr(pred, rgb) -> float:
-    import torch
-    return -10.0 * math.log10(float(torch.mean((pred.clamp(0, 1) - rgb) ** 2)))
+    """PSNR (dB) of predictions (n, 3) against rgb (n, 3), clamped as the bench's evaluation."""
+    from cloudstudio.nerf.evaluate import psnr_from_mse
+    return psnr_from_mse(float(((pred.clamp(0, 1) - rgb) ** 2).mean()))
 
 
 def run_ours(trainer, steps: int, log_rows: list, eval_preds: dict) -> float:
     """Train ``trainer`` ``steps`` steps with the lock-step jitter; evaluate at MARKS. -> seconds."""
+    import torch
+
     from cloudstudio.nerf.model import render_in_chunks
     from cloudstudio.nerf.trainer import CallbackPoint
 
@@ -148,7 +150,6 @@ def run_ours(trainer, steps: int, log_rows: list, eval_preds: dict) -> float:
             model = trainer.model
             model.eval()
             try:
-                import torch
                 with torch.no_grad():
                     out = render_in_chunks(model, model.make_rays(b.origins, b.directions, None), 4096)
             finally:
