@@ -17,7 +17,9 @@ Rules (why each is there):
   it is only ~0.7 m under the eyes); ceiling: the highest one above the cameras; walls: vertical
   boundary planes. No visible floor simply yields no floor;
 - a point joins a plane only if its normal agrees with the plane's, so table legs and sofa sides
-  that touch the floor or a wall stay things.
+  that touch the floor or a wall stay things;
+- one wall per layer: of parallel walls facing the same way closer than the ghost band, only the
+  largest is a wall (the other is its ghost, or the front of a shelf standing against it).
 """
 
 from __future__ import annotations
@@ -139,7 +141,7 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
             cands.append((CEILING, n, d, area, h))
         elif abs(c) < np.sin(np.radians(cfg.angle_deg)):
             cands.append((WALL, n, d, area, 0.0))
-    cands = _one_floor_one_ceiling(cands)
+    cands = _one_wall_per_layer(_one_floor_one_ceiling(cands), max(3 * thresh, cfg.ghost_m), cfg.angle_deg)
     best = np.full(n_pts, np.inf)
     thresh = cfg.assign_voxels * cloud.voxel
     for k, (cls, n, d, area, _) in enumerate(cands):
@@ -157,6 +159,21 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
         res.planes.append(Plane(n, d, cls, name, area))
     res.outside &= res.label == 0
     return res
+
+
+def _one_wall_per_layer(cands: list, gap: float, angle_deg: float) -> list:
+    """Of wall candidates facing the same way and less than ``gap`` apart, keep the largest. Both
+    pass the boundary test because what lies within ``gap`` behind a boundary counts as that
+    boundary seen too deep; so the smaller one is either that ghost layer or, in front of the
+    wall, the face of something standing against it (a shelf's front, 20 cm out, 0.7 m2 against
+    the wall's 8 m2, measured on room-shelf_wall-0 with a 15-minute field), which stays a thing."""
+    walls = sorted((c for c in cands if c[0] == WALL), key=lambda c: -c[3])
+    kept: list = []
+    cos = np.cos(np.radians(angle_deg))
+    for c in walls:
+        if not any(float(c[1] @ k[1]) > cos and abs(c[2] - k[2]) < gap for k in kept):
+            kept.append(c)
+    return [c for c in cands if c[0] != WALL or any(c is k for k in kept)]
 
 
 def _one_floor_one_ceiling(cands: list) -> list:

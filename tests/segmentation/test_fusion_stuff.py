@@ -64,3 +64,41 @@ def test_despeckle_drops_lone_pixels_and_keeps_thin_poles() -> None:
     wall = out[2:7, 1:6].copy()
     wall[2, 3] = 3.0  # (4, 4): the floater
     assert np.all(wall == 3.0)
+
+
+def _grid_plane(origin, u, v, nu, nv, normal, step):
+    """Points on origin + i*step*u + j*step*v (i < nu, j < nv) with one normal."""
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    p = np.asarray(origin, float) + (i.reshape(-1, 1) * step) * np.asarray(u, float) + (j.reshape(-1, 1) * step) * np.asarray(v, float)
+    return p, np.tile(np.asarray(normal, float), (len(p), 1))
+
+
+def test_a_shelf_front_against_a_wall_is_no_second_wall() -> None:
+    """A 4 x 4 x 2.5 m room; a shelf's 1 x 1.4 m front stands 0.2 m before the wall y = 2 (the
+    wall behind it unseen). Within rendered depth's 0.25 m ghost band both pass the boundary
+    test; only the larger one is a wall, the shelf's front stays a thing."""
+    from cloudstudio.segmentation.stuff import WALL, StuffConfig, classify_stuff
+
+    s = 0.025
+    parts = [_grid_plane((-2, -2, 0), (1, 0, 0), (0, 1, 0), 160, 160, (0, 0, 1), s)]        # floor
+    for x, nx in ((-2, 1), (2, -1)):
+        parts.append(_grid_plane((x, -2, 0), (0, 1, 0), (0, 0, 1), 160, 100, (nx, 0, 0), s))
+    parts.append(_grid_plane((-2, -2, 0), (1, 0, 0), (0, 0, 1), 160, 100, (0, 1, 0), s))   # wall y = -2
+    back, bn = _grid_plane((-2, 2, 0), (1, 0, 0), (0, 0, 1), 160, 100, (0, -1, 0), s)      # wall y = 2
+    hidden = (np.abs(back[:, 0]) < 0.5) & (back[:, 2] < 1.4)
+    parts.append((back[~hidden], bn[~hidden]))
+    shelf = _grid_plane((-0.5, 1.8, 0.0), (1, 0, 0), (0, 0, 1), 40, 56, (0, -1, 0), s)      # shelf front
+    parts.append(shelf)
+    pts = np.concatenate([p for p, _ in parts])
+    nrm = np.concatenate([n for _, n in parts])
+    cloud = SurfaceCloud(pts, np.full_like(pts, 0.5), nrm, s)
+    c2w = np.tile(np.eye(4), (4, 1, 1))
+    c2w[:, :3, 3] = [(0.3, 0, 1.5), (-0.3, 0, 1.5), (0, 0.3, 1.5), (0, -0.3, 1.5)]
+    c2w[:, :3, :3] = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])  # level, looking +y
+    cfg = StuffConfig(behind_fraction=0.05, assign_voxels=2.0, ghost_m=0.25)  # rendered depth's
+    st = classify_stuff(cloud, c2w, cfg)
+    walls = [p for p in st.planes if p.cls == WALL]
+    assert len(walls) == 4
+    assert min(abs(p.d) for p in walls) > 1.9  # no wall 1.8 m out
+    n_shelf = len(shelf[0])
+    assert np.mean(st.label[-n_shelf:] == 0) > 0.95  # the shelf's front is left to the things
