@@ -18,8 +18,9 @@ Rules (why each is there):
   boundary planes. No visible floor simply yields no floor;
 - a point joins a plane only if its normal agrees with the plane's, so table legs and sofa sides
   that touch the floor or a wall stay things;
-- one wall per layer: of parallel walls facing the same way closer than the ghost band, only the
-  largest is a wall (the other is its ghost, or the front of a shelf standing against it).
+- one wall per side: of walls facing the same way the largest is the wall; a smaller one just
+  behind it is its ghost, one in front of it that does not rise as high is the front of something
+  standing against it (a shelf).
 """
 
 from __future__ import annotations
@@ -141,7 +142,8 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
             cands.append((CEILING, n, d, area, h))
         elif abs(c) < np.sin(np.radians(cfg.angle_deg)):
             cands.append((WALL, n, d, area, 0.0))
-    cands = _one_wall_per_layer(_one_floor_one_ceiling(cands), max(3 * thresh, cfg.ghost_m), cfg.angle_deg)
+    cands = _one_wall_per_side(_one_floor_one_ceiling(cands), max(3 * thresh, cfg.ghost_m), cfg.angle_deg,
+                               np.mean(centres, 0))
     best = np.full(n_pts, np.inf)
     thresh = cfg.assign_voxels * cloud.voxel
     for k, (cls, n, d, area, _) in enumerate(cands):
@@ -161,17 +163,23 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
     return res
 
 
-def _one_wall_per_layer(cands: list, gap: float, angle_deg: float) -> list:
-    """Of wall candidates facing the same way and less than ``gap`` apart, keep the largest. Both
-    pass the boundary test because what lies within ``gap`` behind a boundary counts as that
-    boundary seen too deep; so the smaller one is either that ghost layer or, in front of the
-    wall, the face of something standing against it (a shelf's front, 20 cm out, 0.7 m2 against
-    the wall's 8 m2, measured on room-shelf_wall-0 with a 15-minute field), which stays a thing."""
+def _one_wall_per_side(cands: list, gap: float, angle_deg: float, eye: np.ndarray) -> list:
+    """Of wall candidates facing the same way, the largest is the wall; a smaller one is dropped
+    (its points stay for the things) when it lies less than ``gap`` behind it (that wall seen too
+    deep: both pass the boundary test, as what lies within the ghost band counts as the boundary)
+    or anywhere in front of it: the front of something standing against the wall. Measured on
+    room-shelf_wall-0: its shelf's front (0.7-1.3 m2, 0.2-0.36 m out, tilted up to 10 deg by
+    rendered depth) had become a wall with a 15-minute field and with full-resolution views of
+    the 5-minute one. (A front rising out of a wall that is itself seen, such as a chimney
+    breast's, fails the boundary test already: the wall beside it lies behind it.) ``eye`` (3,):
+    a point in free space (the cameras' centre); candidates are (cls, n, d, area, _)."""
     walls = sorted((c for c in cands if c[0] == WALL), key=lambda c: -c[3])
-    kept: list = []
     cos = np.cos(np.radians(angle_deg))
+    kept: list = []
     for c in walls:
-        if not any(float(c[1] @ k[1]) > cos and abs(c[2] - k[2]) < gap for k in kept):
+        # (distance of c from the eye) - (of k): > 0 behind k, < 0 in front of it
+        if not any(float(c[1] @ k[1]) > cos and float(c[1] @ eye + c[2]) - float(k[1] @ eye + k[2]) < gap
+                   for k in kept):
             kept.append(c)
     return [c for c in cands if c[0] != WALL or any(c is k for k in kept)]
 

@@ -73,11 +73,10 @@ def _grid_plane(origin, u, v, nu, nv, normal, step):
     return p, np.tile(np.asarray(normal, float), (len(p), 1))
 
 
-def test_a_shelf_front_against_a_wall_is_no_second_wall() -> None:
-    """A 4 x 4 x 2.5 m room; a shelf's 1 x 1.4 m front stands 0.2 m before the wall y = 2 (the
-    wall behind it unseen). Within rendered depth's 0.25 m ghost band both pass the boundary
-    test; only the larger one is a wall, the shelf's front stays a thing."""
-    from cloudstudio.segmentation.stuff import WALL, StuffConfig, classify_stuff
+def _room_with_a_front(out_m: float, top_m: float = 1.4):
+    """A 4 x 4 x 2.5 m room (voxel 2.5 cm) with a 1 m wide front rising to ``top_m``, ``out_m``
+    before the wall y = 2 (the wall behind it unseen); four level cameras in the middle."""
+    from cloudstudio.segmentation.stuff import StuffConfig, classify_stuff
 
     s = 0.025
     parts = [_grid_plane((-2, -2, 0), (1, 0, 0), (0, 1, 0), 160, 160, (0, 0, 1), s)]        # floor
@@ -85,10 +84,10 @@ def test_a_shelf_front_against_a_wall_is_no_second_wall() -> None:
         parts.append(_grid_plane((x, -2, 0), (0, 1, 0), (0, 0, 1), 160, 100, (nx, 0, 0), s))
     parts.append(_grid_plane((-2, -2, 0), (1, 0, 0), (0, 0, 1), 160, 100, (0, 1, 0), s))   # wall y = -2
     back, bn = _grid_plane((-2, 2, 0), (1, 0, 0), (0, 0, 1), 160, 100, (0, -1, 0), s)      # wall y = 2
-    hidden = (np.abs(back[:, 0]) < 0.5) & (back[:, 2] < 1.4)
+    hidden = (np.abs(back[:, 0]) < 0.5) & (back[:, 2] < top_m)
     parts.append((back[~hidden], bn[~hidden]))
-    shelf = _grid_plane((-0.5, 1.8, 0.0), (1, 0, 0), (0, 0, 1), 40, 56, (0, -1, 0), s)      # shelf front
-    parts.append(shelf)
+    front = _grid_plane((-0.5, 2 - out_m, 0.0), (1, 0, 0), (0, 0, 1), 40, round(top_m / s), (0, -1, 0), s)
+    parts.append(front)
     pts = np.concatenate([p for p, _ in parts])
     nrm = np.concatenate([n for _, n in parts])
     cloud = SurfaceCloud(pts, np.full_like(pts, 0.5), nrm, s)
@@ -96,9 +95,32 @@ def test_a_shelf_front_against_a_wall_is_no_second_wall() -> None:
     c2w[:, :3, 3] = [(0.3, 0, 1.5), (-0.3, 0, 1.5), (0, 0.3, 1.5), (0, -0.3, 1.5)]
     c2w[:, :3, :3] = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])  # level, looking +y
     cfg = StuffConfig(behind_fraction=0.05, assign_voxels=2.0, ghost_m=0.25)  # rendered depth's
-    st = classify_stuff(cloud, c2w, cfg)
+    return classify_stuff(cloud, c2w, cfg), len(front[0])
+
+
+def test_a_shelf_front_against_a_wall_is_no_second_wall() -> None:
+    """A shelf's 1 x 1.4 m front 0.2 m before a wall (inside rendered depth's 0.25 m ghost band)
+    passes the boundary test, as the wall does; only the larger one is a wall."""
+    from cloudstudio.segmentation.stuff import WALL
+
+    st, n_front = _room_with_a_front(0.2)
     walls = [p for p in st.planes if p.cls == WALL]
     assert len(walls) == 4
-    assert min(abs(p.d) for p in walls) > 1.9  # no wall 1.8 m out
-    n_shelf = len(shelf[0])
-    assert np.mean(st.label[-n_shelf:] == 0) > 0.95  # the shelf's front is left to the things
+    assert min(abs(p.d) for p in walls) > 1.9  # no wall nearer than the room's
+    assert np.mean(st.label[-n_front:] == 0) > 0.95  # the shelf's front is left to the things
+
+
+def test_one_wall_per_side_rules() -> None:
+    """Same-facing walls: the largest stays; a smaller one in front of it (any distance) or just
+    behind it (within the gap) goes; one farther behind, or facing another way, stays."""
+    from cloudstudio.segmentation.stuff import WALL, _one_wall_per_side
+
+    n = np.array([0.0, -1.0, 0.0])  # facing the eye at the origin from y = +2
+    wall = (WALL, n, 2.0, 8.0, 0.0)
+    front_far = (WALL, n, 1.5, 1.3, 0.0)       # 0.5 m in front
+    ghost = (WALL, n, 2.2, 1.0, 0.0)           # 0.2 m behind
+    alcove = (WALL, n, 2.6, 1.0, 0.0)          # 0.6 m behind
+    tilted = (WALL, np.array([0.0, -0.98, 0.17]) / np.linalg.norm([0.0, -0.98, 0.17]), 1.9, 1.2, 0.0)
+    side = (WALL, np.array([-1.0, 0.0, 0.0]), 2.0, 1.0, 0.0)
+    kept = _one_wall_per_side([front_far, ghost, alcove, tilted, side, wall], 0.25, 12.0, np.zeros(3))
+    assert [c[3] for c in kept] == [1.0, 1.0, 8.0] and kept[0] is alcove and kept[1] is side
