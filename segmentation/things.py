@@ -181,13 +181,16 @@ def _split_on_supports(g: np.ndarray, local: np.ndarray, facing_up: np.ndarray, 
     lo = cells_xy.min(0) - 3
     shape = tuple(cells_xy.max(0) - lo + 4)
     pieces, feet, rest = [], [], g
-    for b in np.unique(bins):
-        slab = up_pts[bins == b]
+    # a slab is two height bins: a top whose height lies at a bin boundary spreads over two
+    # (room-touching-0's side table from full-resolution views: 0.13 + 0.07 m2, neither a support);
+    # windows start one bin under each bin, so a top within one bin is tested with its top as before
+    for b in np.unique(np.concatenate([bins - 1, bins])):
+        slab = up_pts[(bins == b) | (bins == b + 1)]
         foot = _footprint(np.floor(local[slab, :2] / voxel).astype(int), lo, shape)
         if foot.sum() * voxel ** 2 < cfg.min_support_m2:
             continue
         core = ndimage.binary_erosion(foot, np.ones((3, 3), bool), iterations=2)
-        zs = (b + 1) * voxel
+        zs = (b + 2) * voxel
         above = rest[local[rest, 2] > zs + voxel]
         if len(above) == 0:
             continue

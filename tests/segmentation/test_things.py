@@ -147,3 +147,23 @@ def test_a_cup_takes_no_skirt_of_the_table_top_round_it() -> None:
     obj = next(t for t in kept if t.cls == OBJECT)
     assert np.isin(cup, obj.indices).mean() > 0.95
     assert np.isin(ring, obj.indices).mean() < 0.5
+
+
+def test_a_top_spread_over_two_height_bins_still_supports_a_cup() -> None:
+    """A 0.5 x 0.5 m side table (0.25 m2 >= min_support_m2 0.2) whose top lies on a bin boundary
+    (0.54 m at 2 cm voxels): rendered depth puts part of it just under, part just over, so each
+    height bin alone holds less than 0.2 m2; the cup on it is still its own object."""
+    left = _grid(-0.25, 0.025, -0.25, 0.25, 0.5399)
+    right = _grid(0.035, 0.25, -0.25, 0.25, 0.5401)
+    legs = np.concatenate([np.stack([np.full(600, x), np.full(600, y), np.linspace(0.0, 0.53, 600)], 1)
+                           for x in (-0.22, 0.22) for y in (-0.22, 0.22)])
+    side, ctop = _cylinder(0.0, 0.0, 0.035, 0.54, 0.08)
+    pts = np.concatenate([left, right, legs, side, ctop])
+    normals = np.tile([0.0, 0, 1], (len(pts), 1))
+    k = len(left) + len(right) + len(legs)
+    normals[k:k + len(side)] = [1.0, 0, 0]
+    cup = np.arange(k, len(pts))
+    things = segment_things(pts, normals, np.array([0.0, 0, 1]), 0.0, VOX, ThingsConfig(min_voxels=120, min_piece_voxels=30))
+    assert sorted(t.cls for t in things) == sorted([TABLE, OBJECT])
+    obj = next(t for t in things if t.cls == OBJECT)
+    assert np.isin(cup, obj.indices).mean() > 0.8
