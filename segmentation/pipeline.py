@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cloudstudio.segmentation.cleanup import CleanupConfig, absorb_ghosts
+from cloudstudio.segmentation.feet import FeetConfig, grow_feet
 from cloudstudio.segmentation.fusion import DepthSource, FusionConfig, View, fuse
 from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import CLASS_NAMES, PanopticScene, Segment, colour_for
@@ -35,6 +36,7 @@ class SegmentConfig:
     things: ThingsConfig = field(default_factory=ThingsConfig)
     split: Split2DConfig = field(default_factory=Split2DConfig)
     cleanup: CleanupConfig = field(default_factory=CleanupConfig)
+    feet: FeetConfig = field(default_factory=FeetConfig)
 
 
 def rendered_depth_config() -> SegmentConfig:
@@ -89,6 +91,9 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None =
         if k is not None:  # stuff seen wrong (a floater at the floor): its points join the planes
             st.plane_index[rest[th.indices]] = k
     things = [th for th, k in zip(things, ghost) if k is None]
+    floor_k = [k for k, p in enumerate(st.planes) if p.cls == FLOOR]
+    feet = grow_feet(cloud.points, cloud.normals, np.flatnonzero(st.plane_index == floor_k[0]) if floor_k else np.zeros(0, int),
+                     [rest[th.indices] for th in things], st.up, floor_h, cloud.voxel, config.feet)
     t["split2d"] = time.perf_counter()
     seg = np.zeros(len(cloud), np.int32)
     segments = []
@@ -97,9 +102,10 @@ def segment(source: DepthSource, c2w: np.ndarray, config: SegmentConfig | None =
         seg[st.plane_index == k] = sid
         segments.append(Segment(sid, p.cls, p.name, colour_for(sid)))
     counts: dict[int, int] = {}
-    for th in sorted(things, key=lambda th: -len(th.indices)):
+    for th, foot in sorted(zip(things, feet), key=lambda tf: -len(tf[0].indices)):
         sid = len(segments) + 1
         seg[rest[th.indices]] = sid
+        seg[foot] = sid  # its base, taken back from the floor (segmentation.feet)
         counts[th.cls] = counts.get(th.cls, 0) + 1
         segments.append(Segment(sid, th.cls, f"{CLASS_NAMES[th.cls]}_{counts[th.cls]}", colour_for(sid)))
     scene = PanopticScene(LabelField(cloud.points, seg, cloud.voxel), segments, st.up)
