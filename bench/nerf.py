@@ -77,6 +77,8 @@ def add_parser(bench_subparsers) -> None:
     p.add_argument("--preset", choices=PRESETS, default="cpu-fast")
     p.add_argument("--minutes", type=float, default=5.0, help="training-time budget in minutes (default 5)")
     p.add_argument("--max-steps", type=int, default=None, help="also stop after this many steps")
+    p.add_argument("--pixels", choices=("uniform", "error"), default=None,
+                   help="training pixels drawn uniformly or guided by an error map (default: the preset's)")
     p.add_argument("--max-test-views", type=int, default=None, metavar="N",
                    help="score only the first N held-out views in full (a memory probe at full resolution; "
                         "default: all)")
@@ -222,15 +224,19 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
                image_scale: float, eval_rays: int | None = None, at_steps: set[int] | None = None,
                schedule: bool = True, report_at: list[float] | None = None,
                at_minutes: list[dict] | None = None,
-               max_views: int | None = None) -> tuple[object, object, list[list[float]], float]:
+               max_views: int | None = None, pixels: str | None = None
+               ) -> tuple[object, object, list[list[float]], float]:
     """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds).
-    Each mark of ``report_at`` (minutes) appends a full held-out evaluation to ``at_minutes``."""
+    Each mark of ``report_at`` (minutes) appends a full held-out evaluation to ``at_minutes``.
+    ``pixels``: "uniform" or "error" overrides the preset's pixel sampling (None: the preset's)."""
     from cloudstudio.nerf.evaluate import evaluate_views
     from cloudstudio.nerf.trainer import TrainConfig, Trainer
 
     cfg = TrainConfig.for_preset(preset, minutes=minutes, device=device, early_stop=False, image_scale=image_scale)
     cfg.max_steps = max_steps if max_steps is not None else 10**9  # the time budget decides
     cfg.model.steps_per_eval_batch = 0  # the curve is evaluated here
+    if pixels is not None:
+        cfg.model.pixel_sampling.mode = pixels
     if eval_rays is not None:
         cfg.eval_rays = eval_rays
     trainer = Trainer(cfg, train, held, None)
@@ -321,7 +327,8 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
     load_before = _loadavg()
     trainer, summary, points, warm = train_ours(args.preset, train, held, args.minutes, args.max_steps,
                                                 args.device, scale, eval_rays, report_at=report_at,
-                                                at_minutes=at_minutes, max_views=max_views)
+                                                at_minutes=at_minutes, max_views=max_views,
+                                                pixels=getattr(args, "pixels", None))
     scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk, max_views=max_views)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     intr = held.intrinsics[0]
@@ -330,6 +337,7 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
               "rays_per_s": round(_rays_per_s(trainer), 1), "curve": [[s, p] for _, s, p, _ in points],
               "curve_cpu": [[c, p] for _, _, p, c in points], "train_cpu_seconds": round(sum(trainer.step_cpu_seconds), 3),
               "curve_steps": [[n, s, p] for n, s, p, _ in points], "stop_reason": summary.reason.value, "device": str(trainer.device),
+              "pixels": trainer.cfg.model.pixel_sampling.mode,
               "views": {"train": len(train_idx), "test": len(test_idx),
                         "test_scored": len(scores.psnr)}, "resolution": [intr.width, intr.height],
               "image_scale": scale, "split": split, "warmup_seconds": warm,

@@ -11,7 +11,9 @@ so a reader never pairs a checkpoint with a config from another run.
 Keys of checkpoint.pt: format (int), config_json (str), step (int), train_seconds (float),
 num_images (int), to_model (4x4 list, capture -> model similarity), model (state dict),
 optimizers / schedulers ({group name: state dict}), rng ({name: uint8 generator state}),
-trainer (dict of the trainer's plateau/non-finite counters and its eval history).
+trainer (dict of the trainer's plateau/non-finite counters and its eval history), error_map
+(None, or nerf.pixel_sampler.ErrorMap.state_dict() when pixel sampling is "error"; absent in
+older checkpoints).
 """
 
 from __future__ import annotations

@@ -41,6 +41,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed of a new run (default 0)")
     p.add_argument("--image-scale", type=float, default=None,
                    help="resize the images by this factor (a new run; default 1)")
+    p.add_argument("--pixels", choices=("uniform", "error"), default=None,
+                   help="training pixels drawn uniformly, or half of them where the field errs most "
+                   "(an error map: thin parts such as a lamp's pole); default: the preset's, or the run's own on resume")
     p.add_argument("--no-early-stop", action="store_true", help="do not stop when held-out PSNR plateaus")
     p.add_argument("--fresh", action="store_true", help="discard an existing model and start over")
     p.add_argument("--final-eval", action="store_true", help="PSNR and SSIM of every held-out view at the end")
@@ -83,6 +86,8 @@ def _train_config(args: argparse.Namespace, model_dir: Path):
             cfg.seed = args.seed
         if args.image_scale is not None:
             cfg.image_scale = args.image_scale
+    if getattr(args, "pixels", None) is not None:  # may change on resume: the map starts afresh
+        cfg.model.pixel_sampling.mode = args.pixels
     for name in ("minutes", "max_steps", "device"):
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))

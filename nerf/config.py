@@ -199,6 +199,19 @@ class CameraOptConfig:
 
 
 @dataclass
+class PixelSamplingConfig:
+    """Which training pixels a step draws (nerf/pixel_sampler.py). "uniform" is nerfstudio's;
+    "error" draws ``fraction`` of each batch in proportion to a running per-block RGB error
+    (instant-ngp's error map; blocks of ``block_px`` pixels of one row, ``ema`` the weight of
+    a batch in a block's running mean)."""
+
+    mode: Literal["uniform", "error"] = "uniform"
+    fraction: float = 0.5
+    block_px: int = 16
+    ema: float = 0.5
+
+
+@dataclass
 class NerfactoConfig:
     """Everything the nerfacto model and its trainer need; JSON-serialisable."""
 
@@ -210,6 +223,7 @@ class NerfactoConfig:
     camera_opt: CameraOptConfig = _field(default_factory=CameraOptConfig)
     fit: SceneFitConfig = _field(default_factory=SceneFitConfig)
     occupancy: OccupancyConfig = _field(default_factory=OccupancyConfig)
+    pixel_sampling: PixelSamplingConfig = _field(default_factory=PixelSamplingConfig)
     near_plane: float = 0.05
     far_plane: float = 1000.0
     background_color: Literal["last_sample", "black", "white", "random"] = "last_sample"

@@ -23,6 +23,11 @@ the fit goes into every checkpoint ("scene_fit") and its summary, and a resume r
 would build a different model. ``method="depth-nerfacto"`` attaches sparse SfM depth targets to the
 training rays (``RayDataset.attach_sparse_depth``) for the model's depth loss.
 
+Pixels: ``model.pixel_sampling.mode`` "uniform" (nerfstudio's, every preset's default) draws each
+batch uniformly over the training pixels; "error" draws part of it from a running per-block error
+map (nerf/pixel_sampler.py, saved in the checkpoint), which spends steps on thin parts the field
+misses. Measured in nerf/pixel_sampler.py's docstring.
+
 Callbacks: ``add_callback(CallbackPoint.BEFORE_STEP, fn)`` etc., ``fn(trainer, step)``; the model's
 proposal annealing, update schedule and occupancy-grid updates are registered this way.
 ``mixed_precision`` is not applied: everything runs in float32 except the MLP heads named in
@@ -58,6 +63,7 @@ from cloudstudio.nerf.data import RayBatch, RayDataset
 from cloudstudio.nerf.evaluate import psnr_from_mse
 from cloudstudio.nerf.model import NerfactoModel, render_in_chunks
 from cloudstudio.nerf.optim import build_optimizers
+from cloudstudio.nerf.pixel_sampler import ErrorMap
 from cloudstudio.nerf.scenefit import SceneFit, fit_scene, resolved_config
 
 
@@ -211,6 +217,9 @@ class Trainer:
         self.model.train()
         self.optimizers = build_optimizers(self.model.param_groups(), cfg.model.optim)
         self.batch_rng = torch.Generator().manual_seed(cfg.seed)  # pixel choice (CPU: images live there)
+        ps = cfg.model.pixel_sampling
+        self.error_map = (ErrorMap(train_data.num_pixels, ps.block_px, ps.fraction, ps.ema)
+                          if ps.mode == "error" else None)
         self.sample_rng = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)  # jitter
         self.step_count, self.train_seconds = 0, 0.0
         self.best_psnr, self.evals_since_best, self.last_eval_psnr = -math.inf, 0, None
@@ -251,6 +260,7 @@ class Trainer:
             "optimizers": {k: o.state_dict() for k, (o, _s) in self.optimizers.items()},
             "schedulers": {k: s.state_dict() for k, (_o, s) in self.optimizers.items()},
             "rng": {"batch": self.batch_rng.get_state(), "sample": self.sample_rng.get_state()},
+            "error_map": None if self.error_map is None else self.error_map.state_dict(),
             "trainer": {"best_psnr": self.best_psnr if math.isfinite(self.best_psnr) else None,
                         "evals_since_best": self.evals_since_best, "last_eval_psnr": self.last_eval_psnr,
                         "rollbacks": self.rollbacks, "history": [list(h) for h in self.history]},
@@ -263,6 +273,8 @@ class Trainer:
             sched.load_state_dict(state["schedulers"][k])
         self.batch_rng.set_state(state["rng"]["batch"].cpu())
         self.sample_rng.set_state(state["rng"]["sample"].cpu())
+        if self.error_map is not None and state.get("error_map") is not None:
+            self.error_map.load_state_dict(state["error_map"])
         self.step_count, self.train_seconds = int(state["step"]), float(state["train_seconds"])
         tr = state["trainer"]
         self.best_psnr = -math.inf if tr["best_psnr"] is None else float(tr["best_psnr"])
@@ -329,7 +341,12 @@ class Trainer:
         t0, c0 = time.perf_counter(), time.process_time()
         step = self.step_count
         self._fire(CallbackPoint.BEFORE_STEP, step)
-        batch = self.train_data.sample(self.cfg.model.train_num_rays_per_batch, self.batch_rng).to(self.device)
+        n = self.cfg.model.train_num_rays_per_batch
+        if self.error_map is None:
+            pixels, batch = None, self.train_data.sample(n, self.batch_rng).to(self.device)
+        else:
+            pixels = self.error_map.draw(n, self.batch_rng)
+            batch = self.train_data.rays_of_pixels(pixels).to(self.device)
         rays = self.model.make_rays(batch.origins, batch.directions, batch.camera_indices)
         out = self.model(rays, generator=self.sample_rng)
         terms = self.model.losses(out, batch.rgb, batch.depth)
@@ -342,6 +359,8 @@ class Trainer:
             self.train_seconds += time.perf_counter() - t0  # the budget counts wasted steps too
             return StepResult(self.step_count, float("nan"), float("nan"), skipped=True)
         self.nonfinite_in_a_row = 0
+        if pixels is not None:
+            self.error_map.update(pixels, ((out.rgb.detach() - batch.rgb) ** 2).mean(-1))
         loss.backward()
         for opt, sched in self.optimizers.values():
             opt.step()

@@ -162,6 +162,11 @@ def test_cli_train_resumes_a_project_records_the_stage_and_refuses_another_prese
     stage = json.loads((proj / "project.json").read_text())["stages"]["train"]
     assert stage["ok"] and stage["steps"] == 5 and stage["preset"] == "cpu-fast"
     assert "train: " in (proj / "logs" / "cloudstudio.log").read_text()
+    # --pixels may change on resume: the error map starts then and is saved with the checkpoint
+    assert _cli(["train", str(proj), "--max-steps", "7", "-q", "--device", "cpu", "--pixels", "error"]) == 0
+    state = torch.load(proj / "model" / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 7 and state["error_map"]["started"]
+    assert json.loads((proj / "model" / "config.json").read_text())["model"]["pixel_sampling"]["mode"] == "error"
     with pytest.raises(InputError, match="cpu-fast"):
         _cli(["train", str(proj), "--preset", "nerfacto", "-q"])
     # the fixture's model was trained on the scene's own 9-view split, the project has 10 train views

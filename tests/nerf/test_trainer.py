@@ -56,6 +56,9 @@ def data(transforms) -> tuple[RayDataset, RayDataset]:
     return RayDataset(scene, scene.train_indices, T), RayDataset(scene, scene.test_indices, T)
 
 
+_tiny_config = tiny_config
+
+
 def _params(t: Trainer) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in t.model.state_dict().items() if isinstance(v, torch.Tensor)}
 
@@ -70,8 +73,15 @@ def test_psnr_on_train_rays_rises(data) -> None:
     assert after > before + 4.0, (before, after)  # measured: 14.4 dB -> 22.2 dB
 
 
-def test_resume_continues_exactly_like_an_uninterrupted_run(data, tmp_path) -> None:
+@pytest.mark.parametrize("pixels", ["uniform", "error"])
+def test_resume_continues_exactly_like_an_uninterrupted_run(data, tmp_path, pixels) -> None:
     train, held = data
+
+    def tiny_config(**kw) -> TrainConfig:  # noqa: F811 - this test's pixel sampling
+        cfg = _tiny_config(**kw)
+        cfg.model.pixel_sampling.mode = pixels
+        return cfg
+
     a = Trainer(tiny_config(max_steps=6), train, held)
     a.run()
     pa = _params(a)
@@ -94,6 +104,8 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(data, tmp_path) -> N
     assert extra_a == c.model.get_extra_state()
     assert lrs_a == [o.param_groups[0]["lr"] for o, _s in c.optimizers.values()]
     assert c.step().loss == loss_a  # bit for bit: same batch, same jitter, same optimiser state
+    if pixels == "error":  # the map came back with the checkpoint and keeps guiding the draws
+        assert c.error_map.started and torch.equal(c.error_map.error, a.error_map.error)
 
 
 def _inject_nan(t: Trainer, calls: set[int]) -> list[int]:
