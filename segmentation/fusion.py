@@ -96,6 +96,12 @@ class FusionConfig:
     trunc_voxels: float = 4.0
     depth_max: float = 20.0
     despeckle_rel: float | None = 0.05  # drop depth pixels with < 2 of 8 neighbours within 5 %
+    box_margin: float | None = 0.25  # drop depth pixels whose point lies outside the views' robust
+                                     # box (1st-99th percentiles) grown by this fraction of its size
+                                     # on each side: a field's far background seen through a gap
+                                     # (room-table_top-0, full-size views: depths up to 190 m put
+                                     # 6.7 % of the fused points 0.25 m or more under the floor, and
+                                     # the floor failed the boundary test); None: keep every pixel
 
 
 @dataclass
@@ -116,12 +122,30 @@ def voxel_for_extent(extent: float, fraction: float = 1 / 200, lo: float = 0.01,
     return float(np.clip(extent * fraction, lo, hi))
 
 
-def _scene_extent(views: list[View], stride: int = 8) -> float:
-    """Largest side of the bounding box of sparsely back-projected depth (robust percentiles)."""
+def _scene_box(views: list[View], stride: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)): the 1st and 99th percentiles of sparsely back-projected depth."""
     pts = [backproject(d, intr, c2w, stride) for _, d, intr, c2w in views]
     pts = np.concatenate([p for p in pts if len(p)] or [np.zeros((1, 3))])
     lo, hi = np.percentile(pts, [1, 99], axis=0)
+    return lo, hi
+
+
+def _scene_extent(views: list[View], stride: int = 8) -> float:
+    """Largest side of the bounding box of sparsely back-projected depth (robust percentiles)."""
+    lo, hi = _scene_box(views, stride)
     return float(np.max(hi - lo))
+
+
+def outside_box(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                ) -> np.ndarray:
+    """(H,W) bool: pixels with depth > 0 whose world point lies outside the box [lo, hi]."""
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    cam = np.stack([(u + 0.5 - intr.cx) / intr.fx * z, (v + 0.5 - intr.cy) / intr.fy * z, z], -1)
+    p = cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
+    out = np.zeros(depth.shape, bool)
+    out[v, u] = np.any((p < lo) | (p > hi), axis=1)
+    return out
 
 
 def despeckle(depth: np.ndarray, rel: float = 0.05, min_agree: int = 2) -> np.ndarray:
@@ -161,13 +185,20 @@ def fuse(source: DepthSource, config: FusionConfig = FusionConfig()) -> SurfaceC
     views = list(source.views())
     if not views:
         raise ValueError("the depth source yielded no views")
-    voxel = config.voxel or voxel_for_extent(_scene_extent(views), config.voxel_fraction)
+    lo, hi = _scene_box(views)
+    voxel = config.voxel or voxel_for_extent(float(np.max(hi - lo)), config.voxel_fraction)
+    if config.box_margin is not None:
+        grow = config.box_margin * (hi - lo)
+        lo, hi = lo - grow, hi + grow
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=voxel, sdf_trunc=config.trunc_voxels * voxel,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
     for rgb, depth, intr, c2w in views:
+        depth = np.where(np.isfinite(depth), depth, 0)
+        if config.box_margin is not None:
+            depth = np.where(outside_box(depth, intr, c2w, lo, hi), 0, depth)
         if config.despeckle_rel is not None:
-            depth = despeckle(np.where(np.isfinite(depth), depth, 0), config.despeckle_rel)
+            depth = despeckle(depth, config.despeckle_rel)
         _integrate(o3d, vol, rgb, depth, intr, c2w, config.depth_max)
     pcd = vol.extract_point_cloud()
     pts = np.asarray(pcd.points, float)

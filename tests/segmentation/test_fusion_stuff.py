@@ -124,3 +124,20 @@ def test_one_wall_per_side_rules() -> None:
     side = (WALL, np.array([-1.0, 0.0, 0.0]), 2.0, 1.0, 0.0)
     kept = _one_wall_per_side([front_far, ghost, alcove, tilted, side, wall], 0.25, 12.0, np.zeros(3))
     assert [c[3] for c in kept] == [1.0, 1.0, 8.0] and kept[0] is alcove and kept[1] is side
+
+
+class FarPixelSource(PlaneSource):
+    """The wall of PlaneSource, with a 6 x 6 patch seen through to 150 m (a field's far background)."""
+
+    def views(self):
+        for rgb, depth, intr, c2w in super().views():
+            depth = depth.copy()
+            depth[20:26, 30:36] = 150.0
+            yield rgb, depth, intr, c2w
+
+
+def test_depth_far_outside_the_views_box_is_not_fused() -> None:
+    kept = fuse(FarPixelSource(), FusionConfig(voxel=0.02, depth_max=1000.0))
+    assert len(kept) > 1000 and kept.points[:, 2].max() < 2.1  # only the wall
+    raw = fuse(FarPixelSource(), FusionConfig(voxel=0.02, depth_max=1000.0, box_margin=None))
+    assert raw.points[:, 2].max() > 100  # without the box the far patch becomes surface
