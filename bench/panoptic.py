@@ -10,7 +10,8 @@ A scene is rendered by name (io.synthetic.named_scene: "room-<layout>-<seed>", "
 - ``--source nerf`` ("depth_source": "nerf"): the room is trained first (cpu-fast, ``--minutes``;
   an existing model in ``--work`` is resumed up to that budget, so a rerun does not retrain),
   then depth and colour are RENDERED from the field (segmentation.nerf_source) at
-  ``render_scale`` of the capture size. "seconds" = what a user waits after training: rendering
+  ``render_scale`` of the capture size (default: what `segment` uses, 12 views of about 320x240
+  pixels, the synthetic rooms' full size). "seconds" = what a user waits after training: rendering
   the training views used + fusion + stuff + things. Test views are scored at ``score_scale`` of
   the capture size (default 1: the test images' own resolution, as Panoptic Lifting scores; a
   smaller scale resizes the ground-truth masks, nearest, and shrinks thin parts such as a lamp's
@@ -38,8 +39,9 @@ import time
 from pathlib import Path
 
 DEFAULT_SIZE = (320, 240)
-NERF_SCALE, NERF_VIEWS = 0.4, 12         # the default after-training setting (<= 60 s, measured)
-NERF_SWEEP = ((0.25, 8), (0.25, 16), (0.4, 8), (0.4, 16))
+# the after-training default is `segment`'s own (segmentation.cli_commands: 12 views of about
+# 320x240 pixels, the synthetic rooms' full size); the sweep varies the render scale and views
+NERF_SWEEP = ((0.4, 12), (0.7, 12), (1.0, 8), (1.0, 16))
 SCORE_SCALE = 1.0                       # test views are scored at their own resolution
 GT_SWEEP = ((0.05, None), (0.03, None), (0.02, None), (None, 8), (None, 16))
 
@@ -163,13 +165,20 @@ def _nerf_test_views(scene_dir: Path, model_src, score_scale: float = SCORE_SCAL
 
 
 def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bool = True, log=print,
-             scale: float = NERF_SCALE, score_scale: float = SCORE_SCALE) -> dict:
+             scale: float | None = None, score_scale: float = SCORE_SCALE) -> dict:
+    """``scale`` None: what `segment` renders (segmentation.cli_commands.ROOM_PIXELS)."""
     from cloudstudio.io.synthetic import write_scene
+    from cloudstudio.segmentation.cli_commands import DEFAULT_VIEWS, ROOM_PIXELS, scale_for
 
     scene_dir = work / name
     if not (scene_dir / "gt.json").is_file():
         write_scene(scene_dir, name, width=size[0], height=size[1], overwrite=True)
     train = train_room(scene_dir, minutes, log=log)
+    if scale is None:
+        from cloudstudio.segmentation.fusion import SyntheticDepthSource
+
+        gt = SyntheticDepthSource(scene_dir, "train")
+        scale = scale_for(gt.intrinsics.width, gt.intrinsics.height, ROOM_PIXELS)
     by_scale = {s: _TimedNerfViews(scene_dir, s) for s in {scale} | ({r[0] for r in NERF_SWEEP} if sweep else set())}
     main_views = by_scale[scale]
     t = time.perf_counter()
@@ -177,7 +186,7 @@ def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bo
     log(f"rendered {len(tests[0])} test views at {score_scale:g} of the capture size in "
         f"{time.perf_counter() - t:.1f} s (scoring, not counted)")
     rec = {"scene": name, "depth_source": "nerf", "train": train, "score_scale": score_scale,
-           **evaluate_nerf(scene_dir, main_views, NERF_VIEWS, *tests)}
+           **evaluate_nerf(scene_dir, main_views, DEFAULT_VIEWS, *tests)}
     if sweep:
         rows = []
         for s, n in NERF_SWEEP:
@@ -240,7 +249,7 @@ def main(args) -> int:
             torch.set_num_threads(min(2, torch.get_num_threads()))  # a shared 2-core machine
             rec = run_nerf(args.scene, work, args.minutes, sweep=not getattr(args, "no_sweep", False),
                            log=lambda m: print(m, file=sys.stderr, flush=True),
-                           scale=getattr(args, "scale", None) or NERF_SCALE,
+                           scale=getattr(args, "scale", None),
                            score_scale=getattr(args, "score_scale", None) or SCORE_SCALE)
         else:
             rec = run(args.scene, work, sweep=not getattr(args, "no_sweep", False))

@@ -19,7 +19,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-DEFAULT_SCALE, DEFAULT_VIEWS = 0.4, 12  # rendered depth: measured by `bench panoptic --source nerf`
+# --kind room: 12 views of about 320x240 pixels (a lamp's 3 cm pole is 2-3 pixels wide there,
+# under one at 0.4 of that; `bench panoptic --source nerf` measures PQ against render size)
+DEFAULT_VIEWS, ROOM_PIXELS = 12, 320 * 240
 # --kind object: what `bench panoptic-real` measured on cup, beer and figurine (16 views of about
 # 160x120 pixels, depth median-filtered 5x5)
 OBJECT_VIEWS, OBJECT_PIXELS, OBJECT_MEDIAN_PX = 16, 160 * 120, 5
@@ -39,7 +41,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--gt-depth", action="store_true",
                    help="fuse the ground-truth depth of a synthetic scene folder instead of rendering")
     p.add_argument("--scale", type=float, default=None,
-                   help=f"render at this fraction of the capture size (default {DEFAULT_SCALE})")
+                   help="render at this fraction of the capture size (default: views of about 320x240 "
+                   "pixels for a room, 160x120 for an object)")
     p.add_argument("--max-views", type=int, default=None,
                    help=f"use at most this many views (default {DEFAULT_VIEWS} rendered, all with --gt-depth)")
     p.add_argument("--voxel", type=float, default=None, help="TSDF voxel size in scene units (default: from the extent)")
@@ -115,11 +118,23 @@ def make_source(project: Path, kind: str, gt_depth: bool = False, scale: float |
     if kind == "object":
         src = NerfDepthSource(project, scale=1.0, max_views=max_views or OBJECT_VIEWS, on_view=on_view,
                               device=device, median_px=OBJECT_MEDIAN_PX, cancel=cancel)
-        intr0 = src.scene.intrinsics[src.indices[0]]
-        src.scale = scale or min(1.0, (OBJECT_PIXELS / (intr0.width * intr0.height)) ** 0.5)
+        src.scale = scale or default_scale(src, OBJECT_PIXELS)
         return src
-    return NerfDepthSource(project, scale=scale or DEFAULT_SCALE, max_views=max_views or DEFAULT_VIEWS,
-                           on_view=on_view, device=device, cancel=cancel)
+    src = NerfDepthSource(project, scale=1.0, max_views=max_views or DEFAULT_VIEWS, on_view=on_view,
+                          device=device, cancel=cancel)
+    src.scale = scale or default_scale(src, ROOM_PIXELS)
+    return src
+
+
+def default_scale(src, pixels: int) -> float:
+    """The render scale giving ``src``'s first view about ``pixels`` pixels (see scale_for)."""
+    intr0 = src.scene.intrinsics[src.indices[0]]
+    return scale_for(intr0.width, intr0.height, pixels)
+
+
+def scale_for(width: int, height: int, pixels: int) -> float:
+    """The factor that brings a width x height image to about ``pixels`` pixels, at most 1."""
+    return min(1.0, (pixels / (width * height)) ** 0.5)
 
 
 def run_segment(src, kind: str, cfg=None, proposer=None):
