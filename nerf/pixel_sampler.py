@@ -21,8 +21,12 @@ core each, load 3-4, one run per side, so +-0.3 dB is within seed-to-seed spread
 On room-shelf_wall-0 at 2500 steps the lamp's 3 cm pole holds more of its rays' weight: the share
 of its pixels in four training views whose ray puts > 0.5 of its weight within 5 cm of the
 true depth rose from 0.33-0.42 to 0.40-0.58. On the cup (an object in front of a busy, distant
-background) the map chases the background and loses 1.2 dB at 3 minutes. So it stays a switch
-(``--pixels error``; every preset keeps nerfstudio's uniform draw) for rooms with thin parts.
+background) the map chases the background and loses 1.2 dB at 3 minutes. Nor does it help the
+rooms' labels reliably: 5-minute cpu-fast fields trained alone on the machine, then `cloudstudio
+bench panoptic --source nerf --minutes 5 --no-sweep`: room-shelf_wall-0 PQ 0.886 uniform (4854
+steps, lamp IoU 0.51) vs 0.918 error (4516 steps, 0.67), but room-touching-0 0.908 uniform (4508
+steps, lamp 0.79) vs 0.782 error (4672 steps, lamp 0.49, under the 0.5 a match needs). So it
+stays a switch (``--pixels error``); every preset keeps nerfstudio's uniform draw.
 
 Why by hand: nerfstudio has no error-guided pixel sampler, and instant-ngp's lives in CUDA
 inside its trainer. ``reference_block_means`` is the plain loop the vectorised update is
