@@ -8,7 +8,8 @@ The source's views are read once and kept (fusion and the split both use them): 
 source (segmentation.fusion) or rendered depth (segmentation.nerf_source) alike.
 Things come from voxel components (segmentation.things) and are then split where 2D segment
 boundaries agree across views (segmentation.split2d: two touching pieces of furniture), each
-part classified anew. Segment ids: stuff planes first (floor, ceiling, walls), then things by
+part classified anew; a standing thing's low base (a lamp's 3 cm disc) is taken back from the
+floor (segmentation.feet). Segment ids: stuff planes first (floor, ceiling, walls), then things by
 decreasing size. Sizes are metric (rooms); object-centred captures of unknown scale use
 segmentation.object_centric instead."""
 
