@@ -126,7 +126,10 @@ def segment_object_centric(source: DepthSource, c2w: np.ndarray,
     agree = min(config.min_agree, len(views) - 1)  # two views can only confirm each other once
     if agree > 0:
         views = consistent_views(views, config.agree_rel, agree)
-    cloud = fuse(_Views(views), FusionConfig(voxel=voxel, depth_max=config.depth_max_radii * radius))
+    # depth_max already bounds an object capture (in radii of the camera ring); the room rule's box
+    # (FusionConfig.box_margin) is left out so bench panoptic-real's measured settings stand
+    cloud = fuse(_Views(views), FusionConfig(voxel=voxel, depth_max=config.depth_max_radii * radius,
+                                             box_margin=None))
     t1 = time.perf_counter()
     scene = segment_cloud(cloud, c2w, config)
     return scene, {"fusion": t1 - t0, "segment": time.perf_counter() - t1, "voxel": voxel, "radius": radius,
