@@ -130,21 +130,12 @@ def _scene_box(views: list[View], stride: int = 8) -> tuple[np.ndarray, np.ndarr
     return lo, hi
 
 
-def _scene_extent(views: list[View], stride: int = 8) -> float:
-    """Largest side of the bounding box of sparsely back-projected depth (robust percentiles)."""
-    lo, hi = _scene_box(views, stride)
-    return float(np.max(hi - lo))
-
-
 def outside_box(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, lo: np.ndarray, hi: np.ndarray
                 ) -> np.ndarray:
     """(H,W) bool: pixels with depth > 0 whose world point lies outside the box [lo, hi]."""
-    v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    cam = np.stack([(u + 0.5 - intr.cx) / intr.fx * z, (v + 0.5 - intr.cy) / intr.fy * z, z], -1)
-    p = cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
+    p = backproject(depth, intr, c2w)  # the hit pixels, row-major, as np.nonzero orders them
     out = np.zeros(depth.shape, bool)
-    out[v, u] = np.any((p < lo) | (p > hi), axis=1)
+    out[depth > 0] = np.any((p < lo) | (p > hi), axis=1)
     return out
 
 

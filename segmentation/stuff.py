@@ -19,8 +19,8 @@ Rules (why each is there):
 - a point joins a plane only if its normal agrees with the plane's, so table legs and sofa sides
   that touch the floor or a wall stay things;
 - one wall per side: of walls facing the same way the largest is the wall; a smaller one just
-  behind it is its ghost, one in front of it that does not rise as high is the front of something
-  standing against it (a shelf).
+  behind it is its ghost, one in front of it is the front of something standing against it (a
+  shelf).
 """
 
 from __future__ import annotations
