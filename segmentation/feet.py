@@ -13,8 +13,18 @@ from several things joins the nearest one's bottom. Raised floor that touches no
 a bump of the field) stays floor. Measured on room-shelf_wall-0 (a 5-minute field, views at full
 resolution): floor sigma 0.95 cm, the disc's points at 3.0-4.4 cm (10th-90th percentile).
 
-Why by hand: this is a rule on our own labels (a radius graph from scipy's cKDTree and
-connected components from scipy.sparse.csgraph do the work).
+Footprint (``fill``): the raise alone leaves much of a rendered base to the floor. On
+room-shelf_wall-0's quiet 5-minute field (floor sigma 0.87 cm) the raised part of the 32 cm disc
+is ~24 cm across, and 90 of the 228 fused points within its radius stay floor at 1.2-3.3 cm: the
+TSDF rounds the 3 cm step down over about two voxels, and noise sinks patches of the top. A base
+covers the floor under it, so floor points inside the 2D convex hull (along ``up``) of a foot's
+connected part, or within ``fill_margin_voxels`` of it, join the foot too, if they lie more than
+``fill_k_sigma`` sigmas above the floor (exact depth, flat floor: nothing round the base moves).
+There the lamp's IoU in the test views rose from 0.51 to 0.62 (PQ^scene 0.886 -> 0.908) and no
+other room's figure moved (session 8 note).
+
+Why by hand: this is a rule on our own labels (a radius graph from scipy's cKDTree,
+connected components from scipy.sparse.csgraph and scipy's Delaunay hull do the work).
 
 Units: world (metres for the rooms); heights along ``up`` (3,) unit from ``floor_h``.
 """
@@ -35,6 +45,11 @@ class FeetConfig:
     up_normal: float = 0.9      # a raised point faces up (cos): a base's top does, the skirt the
                                 # TSDF bends up round every leg (normals ~30 deg off) does not
     link_voxels: float = 1.5    # neighbours on the fused surface lie about a voxel apart
+    fill: bool = True           # floor points inside a foot's footprint join it too
+    fill_min_points: int = 10   # a foot this small has no footprint to speak of
+    fill_margin_voxels: float = 2.0  # and floor points this near the foot: the fused base's rim
+                                     # slopes down into the floor over ~2 voxels
+    fill_k_sigma: float = 1.0   # what a footprint takes lies this many sigmas above the floor
 
 
 def grow_feet(points: np.ndarray, normals: np.ndarray, floor_idx: np.ndarray, thing_idx: list[np.ndarray],
@@ -82,4 +97,43 @@ def grow_feet(points: np.ndarray, normals: np.ndarray, floor_idx: np.ndarray, th
     if (~single).any():
         _, nearest = cKDTree(points[seeds]).query(points[raised[reached[~single]]])
         who[~single] = owner[nearest]
-    return [raised[reached[who == k]] for k in range(len(thing_idx))]
+    out = []
+    for k in range(len(thing_idx)):
+        mine = reached[who == k]
+        foot = raised[mine]
+        if cfg.fill and len(foot):
+            low = floor_idx[h - med > max(cfg.fill_k_sigma * sigma, cfg.min_raise_voxels * voxel)]
+            foot = np.union1d(foot, _footprint_fill(points, raised[mine], comp_r[mine], low, up, cfg, voxel))
+        out.append(foot)
+    return out
+
+
+def _plane_coords(xyz: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(N,2) coordinates of ``xyz`` (N,3) in a plane perpendicular to ``up``."""
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    return np.stack([xyz @ a, xyz @ np.cross(up, a)], 1)
+
+
+def _footprint_fill(points: np.ndarray, foot: np.ndarray, comp: np.ndarray, candidates: np.ndarray,
+                    up: np.ndarray, cfg: FeetConfig, voxel: float) -> np.ndarray:
+    """Floor points inside the footprint (2D convex hull along ``up``) of each connected part of
+    ``foot`` (K,) (component labels ``comp`` (K,)): a base covers the floor under it, so what was
+    fused there at the floor's height is the base's own low rim seen through noise."""
+    from scipy.spatial import Delaunay, QhullError, cKDTree
+
+    fxy = _plane_coords(points[candidates], up)
+    take = np.zeros(len(candidates), bool)
+    for c in np.unique(comp):
+        part = foot[comp == c]
+        if len(part) < cfg.fill_min_points:
+            continue
+        try:
+            hull = Delaunay(_plane_coords(points[part], up))
+        except QhullError:  # collinear
+            continue
+        take |= hull.find_simplex(fxy) >= 0
+        if cfg.fill_margin_voxels > 0:
+            d, _ = cKDTree(points[part]).query(points[candidates], distance_upper_bound=cfg.fill_margin_voxels * voxel)
+            take |= np.isfinite(d)
+    return candidates[take]

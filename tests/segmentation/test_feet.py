@@ -61,3 +61,41 @@ def test_disabled_or_without_things_nothing_moves() -> None:
     assert grow_feet(pts, _up_normals(pts), floor_idx, [], up, 0.0, s) == []
     far = grow_feet(pts, _up_normals(pts), floor_idx, [pole[pts[pole, 2] > 0.5]], up, 0.0, s)  # nothing low: no contact
     assert len(far[0]) == 0
+
+
+def _sloped_base_scene():
+    """A base whose fused rim slopes from 3 cm (r = 0.10 m) down to 1.2 cm (r = 0.16 m) and with a
+    fifth of its top sunk to 1.2 cm: under the 3-sigma raise (sigma 0.5 cm), above 1 sigma."""
+    pts, (floor, disc, rug, pole, box), s = _scene()
+    rng = np.random.default_rng(1)
+    r = np.hypot(pts[disc, 0] + 0.5, pts[disc, 1] + 0.5)
+    z = np.where(r < 0.10, 0.03, 0.03 - (r - 0.10) / 0.06 * 0.018)
+    z[(r < 0.10) & (rng.random(len(disc)) < 0.2)] = 0.012
+    pts[disc, 2] = z
+    return pts, (floor, disc, rug, pole, box), s
+
+
+def test_a_bases_low_rim_and_sunk_top_join_through_its_footprint() -> None:
+    pts, (floor, disc, rug, pole, box), s = _sloped_base_scene()
+    floor_idx = np.concatenate([floor, disc, rug])
+    up = np.array([0, 0, 1.0])
+    low = pts[disc, 2] < 0.015  # under 3 sigma: the raise alone leaves these to the floor
+    assert low.sum() > 0.15 * len(disc)
+    bare = set(grow_feet(pts, _up_normals(pts), floor_idx, [pole, box], up, 0.0, s, FeetConfig(fill=False))[0].tolist())
+    assert len(bare & set(disc[low].tolist())) < 0.05 * low.sum()
+    feet = grow_feet(pts, _up_normals(pts), floor_idx, [pole, box], up, 0.0, s)
+    lamp = set(feet[0].tolist())
+    assert len(lamp & set(disc.tolist())) > 0.95 * len(disc)
+    assert len(lamp & set(disc[low].tolist())) > 0.9 * low.sum()
+    assert not lamp & set(rug.tolist())
+    assert len(lamp & set(floor.tolist())) < 0.005 * len(floor)  # the footprint's margin takes few
+
+
+def test_a_footprint_takes_no_flat_floor() -> None:
+    """Exact depth: the floor is flat, so nothing round a base but the base itself moves."""
+    pts, (floor, disc, rug, pole, box), s = _sloped_base_scene()
+    pts[floor, 2] = 0.0
+    floor_idx = np.concatenate([floor, disc, rug])
+    feet = grow_feet(pts, _up_normals(pts), floor_idx, [pole, box], np.array([0, 0, 1.0]), 0.0, s)
+    assert not set(feet[0].tolist()) & set(floor.tolist())
+    assert len(set(feet[0].tolist()) & set(disc.tolist())) > 0.95 * len(disc)
