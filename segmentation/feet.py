@@ -20,8 +20,8 @@ TSDF rounds the 3 cm step down over about two voxels, and noise sinks patches of
 covers the floor under it, so floor points inside the 2D convex hull (along ``up``) of a foot's
 connected part, or within ``fill_margin_voxels`` of it, join the foot too, if they lie more than
 ``fill_k_sigma`` sigmas above the floor (exact depth, flat floor: nothing round the base moves).
-There the lamp's IoU in the test views rose from 0.51 to 0.62 (PQ^scene 0.886 -> 0.908) and no
-other room's figure moved (session 8 note).
+There the lamp's IoU in the test views rose from 0.51 to 0.62 (PQ^scene 0.886 -> 0.908); no
+other room of the bench moved by more than 0.001 (session 8 note).
 
 Why by hand: this is a rule on our own labels (a radius graph from scipy's cKDTree,
 connected components from scipy.sparse.csgraph and scipy's Delaunay hull do the work).
@@ -97,13 +97,13 @@ def grow_feet(points: np.ndarray, normals: np.ndarray, floor_idx: np.ndarray, th
     if (~single).any():
         _, nearest = cKDTree(points[seeds]).query(points[raised[reached[~single]]])
         who[~single] = owner[nearest]
+    low = floor_idx[h - med > max(cfg.fill_k_sigma * sigma, cfg.min_raise_voxels * voxel)]  # fill candidates
     out = []
     for k in range(len(thing_idx)):
         mine = reached[who == k]
         foot = raised[mine]
         if cfg.fill and len(foot):
-            low = floor_idx[h - med > max(cfg.fill_k_sigma * sigma, cfg.min_raise_voxels * voxel)]
-            foot = np.union1d(foot, _footprint_fill(points, raised[mine], comp_r[mine], low, up, cfg, voxel))
+            foot = np.union1d(foot, _footprint_fill(points, foot, comp_r[mine], low, up, cfg, voxel))
         out.append(foot)
     return out
 
