@@ -108,13 +108,6 @@ def grow_feet(points: np.ndarray, normals: np.ndarray, floor_idx: np.ndarray, th
     return out
 
 
-def _plane_coords(xyz: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """(N,2) coordinates of ``xyz`` (N,3) in a plane perpendicular to ``up``."""
-    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    return np.stack([xyz @ a, xyz @ np.cross(up, a)], 1)
-
-
 def _footprint_fill(points: np.ndarray, foot: np.ndarray, comp: np.ndarray, candidates: np.ndarray,
                     up: np.ndarray, cfg: FeetConfig, voxel: float) -> np.ndarray:
     """Floor points inside the footprint (2D convex hull along ``up``) of each connected part of
@@ -122,14 +115,17 @@ def _footprint_fill(points: np.ndarray, foot: np.ndarray, comp: np.ndarray, cand
     fused there at the floor's height is the base's own low rim seen through noise."""
     from scipy.spatial import Delaunay, QhullError, cKDTree
 
-    fxy = _plane_coords(points[candidates], up)
+    from cloudstudio.segmentation.things import _frame
+
+    across = _frame(up)[:2].T  # (3,2): the two floor-plane axes
+    fxy = points[candidates] @ across
     take = np.zeros(len(candidates), bool)
     for c in np.unique(comp):
         part = foot[comp == c]
         if len(part) < cfg.fill_min_points:
             continue
         try:
-            hull = Delaunay(_plane_coords(points[part], up))
+            hull = Delaunay(points[part] @ across)
         except QhullError:  # collinear
             continue
         take |= hull.find_simplex(fxy) >= 0
