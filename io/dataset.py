@@ -12,23 +12,31 @@ Formats (all converted to the internal convention on load):
   p2); a folder or file ``transforms_{train,val,test}.json`` stands for the trio (val is used as
   the test split only when there is no test file: in the instant-ngp exports they are the same
   frames). Suffix-less file paths ("./train/0002") resolve by trying .png then .jpg.
-- COLMAP models (``cameras/images/points3D`` .bin or .txt) through pycolmap; world-to-camera poses.
+- COLMAP models (``cameras/images/points3D`` .bin or .txt) through the bounds-checked readers of
+  :mod:`cloudstudio.io.validate` (not pycolmap: a damaged file must not exhaust memory); poses
+  are world-to-camera there.
 - LLFF ``poses_bounds.npy``: per image a 3x5 matrix [R | t | (h, w, f)] of c2w with columns in the
   axes (down, right, backwards), then near and far depths; rows follow the sorted image names.
 
 Listed images that are missing on disk are skipped with a :class:`MissingImageWarning` (and a log
 line); unreadable or invalid files raise :class:`cloudstudio.io.errors.InputError`.
+
+Datasets are untrusted input. Every file a dataset names must resolve (symlinks followed) inside
+the dataset's folder (or the images folder given), every image must be a PNG / JPEG of a sane
+size, every pose rigid: :mod:`cloudstudio.io.safe_paths` and :mod:`cloudstudio.io.validate`.
+Each loader takes ``confined=False`` for files one wrote oneself that name images elsewhere.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -36,6 +44,10 @@ from cloudstudio.io.atomic import atomic_write_json
 from cloudstudio.io.cameras import Intrinsics, opencv_to_opengl, opengl_to_opencv
 from cloudstudio.io.errors import InputError
 from cloudstudio.io.ply import read_points_ply, write_points_ply
+from cloudstudio.io.safe_paths import check_image, check_inside, confine
+from cloudstudio.io.validate import (MAX_IMAGE_SIDE, ColmapCamera, check_ply_header, check_points, check_rigid,
+                                     load_npy, parse_transforms,
+                                     quaternion_rotation, read_colmap_model)
 
 log = logging.getLogger(__name__)
 
@@ -202,6 +214,21 @@ def _resolve_image(path: Path) -> Path | None:
     return None
 
 
+def _find_image(name: str, base: Path, roots: Sequence[Path] | None, source: Path,
+                frame: int | str) -> Path | None:
+    """The image file a dataset names, or None when it is missing.
+
+    With `roots` (confined loading, the default) the name and the file found (its suffix tried
+    as in _resolve_image) must resolve inside one of them, symlinks included; the returned path
+    is then the real path, so later reads cannot be redirected. Without roots it is as named.
+    """
+    if roots is None:
+        return _resolve_image(base / name)
+    confine(name, base, roots, source, frame)
+    found = _resolve_image(base / name)
+    return None if found is None else check_inside(found, roots, source, frame, name=name)
+
+
 def _warn_missing(missing: list[str], total: int, source: Path) -> None:
     if not missing:
         return
@@ -214,11 +241,14 @@ def _warn_missing(missing: list[str], total: int, source: Path) -> None:
                          "Keep the images next to the dataset file, at the paths it lists.")
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image
+def _image_size(path: Path, source: Path | None = None, frame: int | str | None = None
+                ) -> tuple[int, int]:
+    """(width, height) from the header; InputError for anything but a sane PNG / JPEG."""
+    return check_image(path, source, frame)
 
-    with Image.open(path) as im:  # reads the header only
-        return im.size
+
+def _roots(confined: bool, *folders: Path | None) -> list[Path] | None:
+    return [Path(f) for f in folders if f is not None] if confined else None
 
 
 # ------------------------------------------------------------------------- transforms.json
@@ -228,8 +258,14 @@ _FRAME_KEYS = ("file_path", "transform_matrix") + _INTR_KEYS
 _PINHOLE_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 
 
+_MAX_JSON_BYTES = 256 * 1024 * 1024
+
+
 def _read_json(path: Path) -> dict:
     try:
+        if path.stat().st_size > _MAX_JSON_BYTES:
+            raise InputError(f"{path} is larger than {_MAX_JSON_BYTES >> 20} MB; it is not a "
+                             "transforms.json.", "Choose a nerfstudio or instant-ngp transforms.json.")
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(f"{path} does not exist.", "Choose an existing transforms.json.") from None
@@ -238,6 +274,9 @@ def _read_json(path: Path) -> dict:
     except json.JSONDecodeError as exc:
         raise InputError(f"{path} is not valid JSON ({exc.msg}, line {exc.lineno}).",
                          "Re-export it, or repair the file in a text editor.") from None
+    except (ValueError, RecursionError) as exc:  # over-long integers, absurd nesting
+        raise InputError(f"{path} is not a usable JSON document ({type(exc).__name__}: "
+                         f"{str(exc)[:100]}).", "Re-export it, or repair the file.") from None
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise InputError(f"{path} has no 'frames' list, so it is not a transforms.json.",
                          "Choose a nerfstudio or instant-ngp transforms.json.")
@@ -263,84 +302,113 @@ def _transforms_files(path: Path) -> list[tuple[str, Path]]:
     return [(split, f) for split, f in files if f.is_file() or split == "train"]
 
 
-def _frame_intrinsics(spec: dict, image: Path, source: Path) -> Intrinsics:
+def _frame_intrinsics(spec: dict, image: Path, source: Path, frame: int) -> Intrinsics:
+    """Intrinsics of one frame from its merged, schema-validated spec (None = not given)."""
+    spec = {k: v for k, v in spec.items() if v is not None}
+    where = f"{source}: frame {frame}"
     model = str(spec.get("camera_model", "OPENCV")).upper()
-    if model not in _PINHOLE_MODELS or spec.get("is_fisheye") or float(spec.get("k4", 0.0)):
-        raise InputError(f"{source} uses the camera model {model!r} (fisheye or k4), which "
+    if model not in _PINHOLE_MODELS or spec.get("is_fisheye") or spec.get("k4", 0.0):
+        raise InputError(f"{where} uses the camera model {model!r} (fisheye or k4), which "
                          "cloudstudio cannot represent.", "Undistort the images to OPENCV first.")
-    w, h = spec.get("w"), spec.get("h")
-    if w is None or h is None:
-        w, h = _image_size(image)
+    size = _image_size(image, source, frame)  # always read: the file must be a sane image
+    w, h = spec.get("w", size[0]), spec.get("h", size[1])
     if "fl_x" not in spec and "camera_angle_x" not in spec:
-        raise InputError(f"{source} gives no focal length (fl_x or camera_angle_x).",
+        raise InputError(f"{where} gives no focal length (fl_x or camera_angle_x).",
                          "Add fl_x / fl_y (pixels) to the file.")
     try:
-        w, h = float(w), float(h)
-        fx = spec["fl_x"] if "fl_x" in spec else 0.5 * w / np.tan(0.5 * spec["camera_angle_x"])
-        fy = spec.get("fl_y", 0.5 * h / np.tan(0.5 * spec["camera_angle_y"])
+        fx = spec["fl_x"] if "fl_x" in spec else 0.5 * w / math.tan(0.5 * spec["camera_angle_x"])
+        fy = spec.get("fl_y", 0.5 * h / math.tan(0.5 * spec["camera_angle_y"])
                       if "camera_angle_y" in spec else fx)
-        dist = {k: float(spec.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")}
-        return Intrinsics(w, h, fx, fy, spec.get("cx", w / 2), spec.get("cy", h / 2), **dist)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{source} has invalid camera intrinsics ({exc}).",
+    except (ZeroDivisionError, OverflowError):  # a denormal angle: tan() underflows to 0
+        fx = fy = math.inf
+    dist = {k: float(spec.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")}
+    cx, cy = spec.get("cx", w / 2), spec.get("cy", h / 2)
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
+        raise InputError(f"{where}: the focal length or principal point is not finite "
+                         f"(fx={fx:g}, fy={fy:g}, cx={cx:g}, cy={cy:g}).",
+                         "Repair or re-export the file.")
+    try:
+        return Intrinsics(w, h, fx, fy, cx, cy, **dist)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"{where} has invalid camera intrinsics ({exc}).",
                          "Repair or re-export the file.") from None
 
 
-def _frame_c2w(frame: dict, source: Path) -> np.ndarray:
-    M = np.asarray(frame.get("transform_matrix", []), dtype=np.float64)
+def _frame_c2w(matrix: list, source: Path, frame: int, name: str) -> np.ndarray:
+    """OpenCV c2w of a schema-validated 3x4 / 4x4 OpenGL transform_matrix, checked rigid."""
+    M = np.asarray(matrix, dtype=np.float64)
     if M.shape == (3, 4):
         M = np.vstack([M, [0.0, 0.0, 0.0, 1.0]])
-    if M.shape != (4, 4) or not np.isfinite(M).all():
-        raise InputError(f"{source}: frame {frame.get('file_path')!r} has no valid 4x4 "
-                         "transform_matrix.", "Repair or re-export the file.")
+    check_rigid(M, f"{source}: frame {frame} ({name!r}), field 'transform_matrix'")
     return opengl_to_opencv(M)
 
 
 def _read_ply(path: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
-    xyz, rgb = read_points_ply(path)
+    check_ply_header(path)
+    try:
+        xyz, rgb = read_points_ply(path)
+    except Exception as exc:  # trimesh raises many types for damaged files
+        raise InputError(f"The point file {path} cannot be read ({type(exc).__name__}: {exc}).",
+                         "Re-export the point cloud, or remove ply_file_path from the dataset.") from None
+    check_points(xyz, f"The point file {path}")
     return (xyz, rgb) if len(xyz) else (None, None)
 
 
-def load_transforms_json(path: str | Path) -> SceneData:
+def load_transforms_json(path: str | Path, images: str | Path | None = None,
+                         confined: bool = True) -> SceneData:
     """Load a nerfstudio / instant-ngp dataset: a transforms.json, a transforms_<split>.json
-    (loads its trio) or a folder holding either. Poses convert from OpenGL to OpenCV axes."""
+    (loads its trio) or a folder holding either. Poses convert from OpenGL to OpenCV axes.
+
+    The file is validated against :class:`cloudstudio.io.validate.TransformsFile` and every
+    pose must be rigid. `confined` (the default): every file_path and ply_file_path must resolve
+    inside the file's folder or `images` (symlinks followed), else InputError; pass False only
+    for a file you wrote yourself that names images elsewhere.
+    """
     path = Path(path)
     paths, intrs, poses, splits, names = [], [], [], [], []
     cache: dict[Intrinsics, Intrinsics] = {}  # equal intrinsics share one object
     files = _transforms_files(path)
+    folder = files[0][1].parent
+    roots = _roots(confined, folder, Path(images) if images is not None else None)
     first = _read_json(files[0][1])
+    first_doc = parse_transforms(first, files[0][1])
     for split, file in files:
         data = first if file == files[0][1] else _read_json(file)
-        top = {k: data[k] for k in _INTR_KEYS if k in data}
+        doc = first_doc if data is first else parse_transforms(data, file)
+        top = {k: getattr(doc, k) for k in _INTR_KEYS}
         missing = []
-        for frame in data["frames"]:
-            name = str(frame.get("file_path", ""))
-            image = _resolve_image(file.parent / name) if name else None
+        for index, frame in enumerate(doc.frames):
+            name = frame.file_path
+            image = _find_image(name, file.parent, roots, file, index)
             if image is None:
                 missing.append(name)
                 continue
-            intr = _frame_intrinsics({**top, **{k: frame[k] for k in _INTR_KEYS if k in frame}},
-                                     image, file)
+            spec = {**top, **{k: getattr(frame, k) for k in _INTR_KEYS
+                              if getattr(frame, k) is not None}}
+            intr = _frame_intrinsics(spec, image, file, index)
             paths.append(image)
             intrs.append(cache.setdefault(intr, intr))
-            poses.append(_frame_c2w(frame, file))
+            poses.append(_frame_c2w(frame.transform_matrix, file, index, name))
             splits.append(split)
             names.append(name)
-        _warn_missing(missing, len(data["frames"]), file)
+        _warn_missing(missing, len(doc.frames), file)
     extra = {k: v for k, v in first.items() if k not in _FRAME_KEYS + ("frames", "up")
              and not k.endswith("_filenames") and k != "ply_file_path"}
     points = colors = None
-    ply = first.get("ply_file_path")
-    if ply and (files[0][1].parent / ply).is_file():
-        points, colors = _read_ply(files[0][1].parent / ply)
-    up = np.asarray(first["up"], float) if len(first.get("up", [])) == 3 else None
+    ply = first_doc.ply_file_path
+    if ply:
+        ply_path = (confine(ply, folder, roots, files[0][1], "ply_file_path", what="point file")
+                    if roots is not None else folder / ply)
+        if ply_path.is_file():
+            points, colors = _read_ply(ply_path)
+    up = np.asarray(first_doc.up, float) if first_doc.up is not None else None
     scene = SceneData(paths, intrs, np.stack(poses), points, colors, up,
                       metadata={"format": "transforms.json", "source": str(path), "extra": extra})
     if files[0][0] != "all":
         scene.train_indices = [i for i, s in enumerate(splits) if s == "train"]
         scene.test_indices = [i for i, s in enumerate(splits) if s == "test"]
-    elif "train_filenames" in first or "test_filenames" in first:
-        test = set(first.get("test_filenames", []))
+    elif first_doc.train_filenames is not None or first_doc.test_filenames is not None:
+        test = set(first_doc.test_filenames or [])
         scene.test_indices = [i for i, n in enumerate(names) if n in test]
         scene.train_indices = [i for i, n in enumerate(names) if n not in test]
     else:
@@ -385,94 +453,130 @@ def _write_ply(path: Path, points: np.ndarray, colors: np.ndarray | None) -> Non
 
 
 # ------------------------------------------------------------------------- COLMAP, LLFF
-def _colmap_intrinsics(cam, source: Path) -> Intrinsics:
+def _colmap_intrinsics(cam: ColmapCamera, source: Path) -> Intrinsics:
     """COLMAP camera -> Intrinsics; COLMAP's OpenCV-family models match OpenCV's formulas."""
-    model, p = cam.model.name, [float(v) for v in cam.params]
+    model, p = cam.model, list(cam.params)
     w, h = cam.width, cam.height
-    if model == "SIMPLE_PINHOLE":
-        return Intrinsics(w, h, p[0], p[0], p[1], p[2])
-    if model == "PINHOLE":
-        return Intrinsics(w, h, p[0], p[1], p[2], p[3])
-    if model in ("SIMPLE_RADIAL", "RADIAL"):
-        return Intrinsics(w, h, p[0], p[0], p[1], p[2], *p[3:5])
-    if model == "OPENCV" or (model == "FULL_OPENCV" and not any(p[9:])):
-        k1, k2, p1, p2 = p[4:8]
-        return Intrinsics(w, h, p[0], p[1], p[2], p[3], k1, k2, p1, p2, p[8] if p[8:] else 0.0)
+    try:
+        if model == "SIMPLE_PINHOLE":
+            return Intrinsics(w, h, p[0], p[0], p[1], p[2])
+        if model == "PINHOLE":
+            return Intrinsics(w, h, p[0], p[1], p[2], p[3])
+        if model in ("SIMPLE_RADIAL", "RADIAL"):
+            return Intrinsics(w, h, p[0], p[0], p[1], p[2], *p[3:5])
+        if model == "OPENCV" or (model == "FULL_OPENCV" and not any(p[9:])):
+            k1, k2, p1, p2 = p[4:8]
+            return Intrinsics(w, h, p[0], p[1], p[2], p[3], k1, k2, p1, p2, p[8] if p[8:] else 0.0)
+    except ValueError as exc:
+        raise InputError(f"{source}: camera {cam.id} has invalid intrinsics ({exc}).",
+                         "Re-export the model from COLMAP.") from None
     raise InputError(f"{source} uses the COLMAP camera model {model}, which cloudstudio cannot "
                      "represent.", "Re-run COLMAP with OPENCV, PINHOLE or SIMPLE_RADIAL cameras, "
                      "or undistort the images (colmap image_undistorter).")
 
 
-def load_colmap_model(sparse_dir: str | Path, images_dir: str | Path) -> SceneData:
-    """Load a COLMAP model (e.g. ``sparse/0``) with pycolmap; registered images sorted by name,
-    image files looked up under ``images_dir`` by their COLMAP names."""
-    import pycolmap
-
+def load_colmap_model(sparse_dir: str | Path, images_dir: str | Path, confined: bool = True,
+                      roots: Sequence[Path] | None = None) -> SceneData:
+    """Load a COLMAP model (e.g. ``sparse/0``, .bin or .txt) with the bounds-checked readers of
+    :mod:`cloudstudio.io.validate`; images sorted by name, looked up under ``images_dir`` by
+    their COLMAP names, which must resolve inside it (or inside `roots`, e.g. the dataset's
+    folder, when given; symlinks followed) unless `confined` is False. Every pose must be rigid
+    and every image a sane PNG / JPEG."""
     sparse_dir, images_dir = Path(sparse_dir), Path(images_dir)
     if not any((sparse_dir / f"images.{e}").is_file() for e in ("bin", "txt")):
         raise InputError(f"{sparse_dir} holds no COLMAP model (images.bin / images.txt).",
                          "Choose the folder with cameras, images and points3D files (sparse/0).")
-    try:
-        rec = pycolmap.Reconstruction(str(sparse_dir))
-    except Exception as exc:  # pycolmap raises several types for damaged files
-        raise InputError(f"{sparse_dir} could not be read as a COLMAP model ({exc}).",
-                         "Re-export the model from COLMAP.") from None
-    cams = {cid: _colmap_intrinsics(cam, sparse_dir) for cid, cam in rec.cameras.items()}
-    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    model = read_colmap_model(sparse_dir)
+    images = sorted(model.images, key=lambda im: im.name)
     if not images:
         raise InputError(f"{sparse_dir} has no registered images.", "Re-run SfM on the capture.")
+    roots = (list(roots) if roots is not None else [images_dir]) if confined else None
+    if roots is not None:
+        check_inside(images_dir, roots, sparse_dir, what="images folder", name=images_dir.name)
+    cams: dict[int, Intrinsics] = {}
     paths, intrs, poses, names, missing = [], [], [], [], []
     for im in images:
-        path = _resolve_image(images_dir / im.name)
+        where = f"{sparse_dir}: image {im.id} ({im.name!r})"
+        path = _find_image(im.name, images_dir, roots, sparse_dir, f"image {im.id}")
         if path is None:
             missing.append(im.name)
             continue
-        w2c = np.vstack([im.cam_from_world().matrix(), [0.0, 0.0, 0.0, 1.0]])
+        _image_size(path, sparse_dir, f"image {im.id}")
+        R = quaternion_rotation(np.asarray(im.qvec), where)
+        t = np.asarray(im.tvec, np.float64)
         c2w = np.eye(4)
-        c2w[:3, :3], c2w[:3, 3] = w2c[:3, :3].T, -w2c[:3, :3].T @ w2c[:3, 3]
+        c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ t
+        check_rigid(c2w, where)
+        if im.camera_id not in cams:
+            cams[im.camera_id] = _colmap_intrinsics(model.cameras[im.camera_id], sparse_dir)
         paths.append(path)
         intrs.append(cams[im.camera_id])
         poses.append(c2w)
         names.append(im.name)
     _warn_missing(missing, len(images), sparse_dir)
-    pts = list(rec.points3D.values())
-    xyz = np.array([p.xyz for p in pts], np.float32).reshape(-1, 3) if pts else None
-    rgb = np.array([p.color for p in pts], np.uint8).reshape(-1, 3) if pts else None
-    scene = SceneData(paths, intrs, np.stack(poses), xyz, rgb,
+    scene = SceneData(paths, intrs, np.stack(poses), model.xyz, model.rgb,
                       metadata={"format": "colmap", "source": str(sparse_dir),
                                 "image_names": names})
     scene.split(8)
     return scene
 
 
-def load_llff(poses_bounds_npy: str | Path, images_dir: str | Path) -> SceneData:
+def load_llff(poses_bounds_npy: str | Path, images_dir: str | Path, confined: bool = True,
+              roots: Sequence[Path] | None = None) -> SceneData:
     """Load LLFF ``poses_bounds.npy`` (N, 17); rows pair with the sorted images in ``images_dir``
-    (as LLFF pairs them); intrinsics are rescaled when the images are a resized copy."""
+    (as LLFF pairs them); intrinsics are rescaled when the images are a resized copy.
+
+    Every row must hold a rigid pose, a positive height, width and focal length and bounds
+    0 < near <= far; every image must resolve inside ``images_dir`` (or `roots` when given;
+    unless `confined` is False) and be a sane PNG / JPEG, all of one size."""
     path, images_dir = Path(poses_bounds_npy), Path(images_dir)
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path} cannot be read as a numpy array ({exc}).",
-                         "Choose the poses_bounds.npy written by LLFF's imgs2poses.") from None
+    arr = load_npy(path, "Choose the poses_bounds.npy written by LLFF's imgs2poses.")
     if arr.ndim != 2 or arr.shape[1] != 17 or not np.isfinite(arr).all():
         raise InputError(f"{path} has shape {arr.shape}, not (N, 17) finite values.",
                          "Choose the poses_bounds.npy written by LLFF's imgs2poses.")
+    arr = arr.astype(np.float64)
+    roots = (list(roots) if roots is not None else [images_dir]) if confined else None
+    if roots is not None:
+        check_inside(images_dir, roots, path, what="images folder", name=images_dir.name)
     files = sorted(p for p in images_dir.iterdir() if p.suffix in IMAGE_SUFFIXES) \
         if images_dir.is_dir() else []
     if len(files) != len(arr):
         raise InputError(f"{path} has {len(arr)} poses but {images_dir} holds {len(files)} "
                          "images.", "Use the images folder the poses were computed from.")
+    if roots is not None:
+        files = [check_inside(p, roots, path, f"image {p.name}", name=p.name) for p in files]
     mats = arr[:, :15].reshape(-1, 3, 5)
     c2w = np.tile(np.eye(4), (len(arr), 1, 1))
     # LLFF columns are (down, right, backwards) = (y, x, -z) of OpenCV.
     c2w[:, :3, 0], c2w[:, :3, 1], c2w[:, :3, 2] = mats[:, :, 1], mats[:, :, 0], -mats[:, :, 2]
     c2w[:, :3, 3] = mats[:, :, 3]
-    width, height = _image_size(files[0])
+    sizes = [_image_size(p, path, f"image {p.name}") for p in files]
+    width, height = sizes[0]
+    for k, size in enumerate(sizes):
+        if size != sizes[0]:
+            raise InputError(f"{path}: image {files[k].name} is {size[0]}x{size[1]} but "
+                             f"{files[0].name} is {width}x{height}; LLFF images share one size.",
+                             "Use the images folder the poses were computed from.")
     cache: dict[Intrinsics, Intrinsics] = {}
     intrs = []
-    for h, w, f in mats[:, :, 4]:
+    for k, (h, w, f) in enumerate(mats[:, :, 4]):
+        where = f"{path}: row {k} ({files[k].name})"
+        if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE and 0 < f <= 1e9):
+            raise InputError(f"{where}: height, width and focal length must be > 0 (sizes 1 to "
+                             f"{MAX_IMAGE_SIDE} px), got h={h:g}, w={w:g}, f={f:g}.",
+                             "Choose the poses_bounds.npy written by LLFF's imgs2poses.")
+        check_rigid(c2w[k], where)
+        near, far = arr[k, 15:17]
+        if not 0 < near <= far:
+            raise InputError(f"{where}: the depth bounds near={near:g}, far={far:g} are not "
+                             "0 < near <= far.", "Choose the poses_bounds.npy written by "
+                             "LLFF's imgs2poses.")
         sx, sy = width / w, height / h
-        intr = Intrinsics(width, height, f * sx, f * sy, width / 2, height / 2)
+        try:
+            intr = Intrinsics(width, height, f * sx, f * sy, width / 2, height / 2)
+        except ValueError as exc:
+            raise InputError(f"{where}: invalid intrinsics ({exc}).", "Choose the "
+                             "poses_bounds.npy written by LLFF's imgs2poses.") from None
         intrs.append(cache.setdefault(intr, intr))
     scene = SceneData(files, intrs, c2w, metadata={"format": "llff", "source": str(path),
                                                    "near_far": arr[:, 15:17].tolist()})

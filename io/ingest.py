@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from cloudstudio.io.atomic import atomic_dir
-from cloudstudio.io.errors import ProjectError, UserError
+from cloudstudio.io.errors import UserError
 
 StageProgress = Callable[[str, int, int], None]
 
@@ -74,18 +74,17 @@ def ingest(source: Path | str, out: Path | str, overwrite: bool = False, capture
         InputError / ProjectError / ReconstructionError (all UserError) with what to do.
     """
     from cloudstudio.io import capture
-    from cloudstudio.io.project import Project, check_writable_parent
+    from cloudstudio.io.project import Project, check_output_folder, check_writable_parent
     source, out = Path(source).expanduser(), Path(out).expanduser()
     info = capture.probe(source, capture_config)  # bad input fails before anything is written
-    if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
-        raise ProjectError(f"'{out}' already exists and is not empty; it was left untouched.",
-                           "Choose another output folder, or pass --overwrite to replace it.")
+    replace = check_output_folder(out, [source, Path(info.path)], overwrite)
     check_writable_parent(out)
-    if out.exists() and out.is_dir() and not any(out.iterdir()):
+    if replace and not any(out.iterdir()):
         out.rmdir()
+        replace = False
     project = None
     try:
-        with atomic_dir(out, replace=overwrite) as tmp:
+        with atomic_dir(out, replace=replace) as tmp:
             project = Project.create(tmp, source={"path": str(source.resolve()), "kind": info.kind})
             summary = _run_stages(project, info, capture_config, sfm_config, progress, cancel)
             project.close_log()

@@ -28,11 +28,11 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 from cloudstudio import __version__
 from cloudstudio.io.atomic import atomic_write_json
-from cloudstudio.io.errors import ProjectError
+from cloudstudio.io.errors import InputError, ProjectError
 
 SCHEMA_VERSION = 1
 PROJECT_FILE = "project.json"
@@ -209,3 +209,62 @@ def check_writable_parent(target: Path) -> None:
     except OSError as exc:
         raise ProjectError(f"Cannot write to '{parent}' ({exc.strerror or exc}).",
                            "Choose an output folder you can write to (e.g. in your home folder).") from exc
+
+
+class OverwriteRefused(ProjectError, InputError):
+    """The output folder exists and may not be replaced (it is not a cloudstudio project, or it
+    is, contains or lies inside the input). Both a ProjectError and an InputError."""
+
+
+def is_project(folder: Path | str) -> bool:
+    """True when `folder` holds a project.json this code wrote (parsed and validated)."""
+    path = Path(folder) / PROJECT_FILE
+    try:
+        if not path.is_file() or path.stat().st_size > 64 * 1024 * 1024:
+            return False
+        validate_document(json.loads(path.read_text(encoding="utf-8")), path)
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError, ProjectError):
+        return False
+    return True
+
+
+def check_output_folder(out: Path | str, sources: Iterable[Path | str], overwrite: bool) -> bool:
+    """Decide whether a new project may be written at `out` (ingest and import both ask here).
+
+    -> True when `out` exists (an empty folder, or a project --overwrite may replace), False when
+    it does not. Raises OverwriteRefused, before anything is written, when `out` is a file, is a
+    non-empty folder without `overwrite`, and with `overwrite` when it is the input, contains or
+    lies inside one of `sources` (symlinks followed), or is not a cloudstudio project (no valid
+    project.json): --overwrite replaces a project, never a folder of the user's files.
+    """
+    out = Path(out)
+    if not os.path.lexists(out):
+        return False
+    if not out.is_dir():
+        raise OverwriteRefused(f"'{out}' exists and is not a folder; it was left untouched.",
+                               "Choose a new folder for the project.")
+    try:
+        empty = not any(out.iterdir())
+    except OSError as exc:
+        raise OverwriteRefused(f"'{out}' cannot be read ({exc.strerror or exc}); it was left "
+                               "untouched.", "Choose a new folder for the project.") from None
+    if empty:
+        return True
+    if not overwrite:
+        raise OverwriteRefused(f"'{out}' already exists and is not empty; it was left untouched.",
+                               "Choose another output folder, or pass --overwrite to replace it.")
+    real = Path(os.path.realpath(out))
+    inputs = [(src, Path(os.path.realpath(os.path.expanduser(str(src))))) for src in sources]
+    clash = ([("is the input itself", s) for s, r in inputs if r == real]
+             + [(f"contains the input '{s}'", s) for s, r in inputs if real in r.parents]
+             + [(f"lies inside the input '{s}'", s) for s, r in inputs if r in real.parents])
+    if clash:
+        raise OverwriteRefused(f"'{out}' {clash[0][0]}; --overwrite would delete the input, so "
+                               "nothing was changed.", "Choose an output folder outside the input "
+                               "(for example next to it).")
+    if not is_project(out):
+        raise OverwriteRefused(f"'{out}' is not a cloudstudio project (it has no valid "
+                               f"{PROJECT_FILE}), so --overwrite will not delete it; it was left "
+                               "untouched.", "Choose a new or empty output folder, or delete "
+                               f"'{out}' yourself if you no longer need what it holds.")
+    return True

@@ -82,7 +82,9 @@ def test_transforms_round_trip_figurine(tmp_path):
     scene = D.load_transforms_json(DATA / "figurine")
     out = D.save_transforms_json(scene, tmp_path)
     assert out == tmp_path / "transforms.json"
-    back = D.load_transforms_json(out)
+    with pytest.raises(InputError, match="climbs out"):  # it names images in shared/data
+        D.load_transforms_json(out)
+    back = D.load_transforms_json(out, confined=False)
     assert back.image_paths == scene.image_paths
     np.testing.assert_allclose(back.c2w, scene.c2w, atol=1e-9)
     assert back.intrinsics == scene.intrinsics and back.intrinsics[0].has_distortion
@@ -96,7 +98,8 @@ def test_transforms_round_trip_figurine(tmp_path):
 @needs_data
 def test_transforms_round_trip_per_frame_intrinsics_and_points(tmp_path):
     mouse = D.load_colmap_model(DATA / "mouse/sparse/0", DATA / "mouse/images")
-    back = D.load_transforms_json(D.save_transforms_json(mouse, tmp_path / "t.json"))
+    back = D.load_transforms_json(D.save_transforms_json(mouse, tmp_path / "t.json"),
+                                  confined=False)
     assert back.intrinsics == mouse.intrinsics  # 56 different cameras, written per frame
     np.testing.assert_allclose(back.c2w, mouse.c2w, atol=1e-9)
     np.testing.assert_array_equal(back.points, mouse.points)
@@ -227,14 +230,17 @@ def test_mouse_pinhole_camera_per_image():
 def test_colmap_missing_images_and_bad_dir(tmp_path):
     images = tmp_path / "images"
     images.mkdir()
-    for nm in ["1.jpg", "2.jpg", "3.jpg"]:
-        (images / nm).symlink_to(DATA / "cup/images" / nm)
+    for nm in ["1.jpg", "2.jpg", "3.jpg"]:  # copies: a symlink out of images/ is refused
+        (images / nm).write_bytes((DATA / "cup/images" / nm).read_bytes())
     with pytest.warns(D.MissingImageWarning, match="74 of 77"):
         scene = D.load_colmap_model(DATA / "cup/sparse/0", images)
     assert [p.name for p in scene.image_paths] == ["1.jpg", "2.jpg", "3.jpg"]
     with pytest.raises(InputError, match="no COLMAP model"):
         D.load_colmap_model(tmp_path, images)
     (tmp_path / "images.bin").write_bytes(b"\x00garbage")
+    with pytest.raises(InputError, match="no cameras.bin"):
+        D.load_colmap_model(tmp_path, images)
+    (tmp_path / "cameras.bin").write_bytes(b"\x00garbage")
     with pytest.raises(InputError, match="could not be read"):
         D.load_colmap_model(tmp_path, images)
 
