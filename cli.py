@@ -205,8 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_nerf_bench(bsub)
     from cloudstudio.bench.nerf_lockstep import add_parser as add_lockstep_bench
     add_lockstep_bench(bsub)
+    from cloudstudio.bench.calibration import add_parser as add_calibration_bench
+    add_calibration_bench(bsub)
     from cloudstudio.nerf.cli_commands import add_parsers as add_nerf
     add_nerf(sub)
+    from cloudstudio.nerf.doctor_cli import add_parsers as add_doctor
+    add_doctor(sub)
     from cloudstudio.segmentation.cli_commands import add_bench_parser as add_panoptic_bench
     from cloudstudio.segmentation.cli_commands import add_parsers as add_segment
     add_segment(sub)

@@ -218,7 +218,8 @@ def main(args) -> int:
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     from cloudstudio.io.atomic import atomic_write_json
-    atomic_write_json(out, figures)
+    from cloudstudio.bench.machine_record import with_machine
+    atomic_write_json(out, with_machine(figures))
     print(json.dumps({k: v for k, v in figures.items() if k not in ("rungs", "worst_stalls")}, indent=1))
     editor.shutdown()
     if xvfb is not None:

@@ -49,7 +49,8 @@ def add_bench_parser(bsub) -> None:
     b.add_argument("--json", required=True, help="write the figures here")
     b.add_argument("--out", default=None, help="also write the exports into this folder")
     b.add_argument("--views", type=int, default=d.views, help=f"training views to bake from (default {d.views})")
-    b.add_argument("--scale", type=float, default=d.scale, help=f"render resolution factor (default {d.scale})")
+    b.add_argument("--scale", type=float, default=d.scale,
+                   help="render resolution factor (default: what the voxel needs, nerf.export.export_scale)")
     b.add_argument("--voxel", type=float, default=None, help="voxel size in metres (default: from extent)")
     b.add_argument("--threshold", type=float, default=THRESHOLD, help="distance threshold, m (default 0.02)")
     b.add_argument("--what", choices=("both", "mesh", "pointcloud"), default="both")
@@ -169,8 +170,7 @@ def gt_depth_views(scene_dir: Path, cameras: list, indices: list[int]):
 
 def _bake_all(project: Path, args: argparse.Namespace, gt: dict):
     """-> {source: (views, render seconds)}: the field's renders and, with --oracle, GT depth."""
-    from cloudstudio.nerf.bake import render_rgbd
-    from cloudstudio.nerf.export import load_trained, project_cameras
+    from cloudstudio.nerf.export import ExportSettings, load_trained, project_cameras, render_export_views
 
     idx = list(gt["train_indices"])
     if args.views and 0 < args.views < len(idx):
@@ -178,7 +178,10 @@ def _bake_all(project: Path, args: argparse.Namespace, gt: dict):
     t0 = time.perf_counter()
     tm = load_trained(project)
     cams = project_cameras(project, args.views or None)
-    sources = {"field": (render_rgbd(tm, cams, args.scale), time.perf_counter() - t0)}
+    views, scale, voxel = render_export_views(tm, cams, ExportSettings(views=args.views, scale=args.scale,
+                                                                       voxel=args.voxel))
+    args.voxel, args.render_scale = voxel, scale
+    sources = {"field": (views, time.perf_counter() - t0)}
     if args.oracle:
         sources["gt-depth"] = (gt_depth_views(project, cams, idx), 0.0)
     return sources
@@ -222,8 +225,10 @@ def main(args: argparse.Namespace) -> int:
     if args.proxy_views:
         result["proxy"] = _proxy(project, args, gt_mesh, gt_samples, visible)
     result["loadavg_after"] = Path("/proc/loadavg").read_text().split()[:3]
+    result["settings"]["render_scale"] = getattr(args, "render_scale", args.scale)
     _print_table(result)
-    atomic_write_json(args.json, result)
+    from cloudstudio.bench.machine_record import with_machine
+    atomic_write_json(args.json, with_machine(result))
     return 0
 
 
@@ -276,7 +281,8 @@ def _bench_object(project: Path, args: argparse.Namespace) -> int:
                  gt_visible_fraction=float(visible.mean()))
         result[what] = r
     _print_table({**result, "gt": {"visible_fraction": float(visible.mean())}})
-    atomic_write_json(args.json, result)
+    from cloudstudio.bench.machine_record import with_machine
+    atomic_write_json(args.json, with_machine(result))
     return 0
 
 

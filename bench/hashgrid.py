@@ -103,6 +103,8 @@ def main(args) -> int:
               f"{r['cpp_fwdbwd_ms']:>9.1f}{r['speedup_fwdbwd']:>9.2f}{r['speedup_fwdbwd_x']:>15.2f}")
     path = Path(args.json) if args.json else Path(__file__).resolve().parent / "results" / "hashgrid.json"
     path.parent.mkdir(parents=True, exist_ok=True)
+    from cloudstudio.bench.machine_record import with_machine
+    recs = [with_machine(r) for r in recs]
     path.write_text(json.dumps(recs, indent=2) + "\n")
     print(f"wrote {path} (ms are medians of {args.repeats} runs, {recs[0]['threads']} threads)", file=sys.stderr)
     return 0

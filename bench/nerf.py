@@ -93,6 +93,10 @@ def add_parser(bench_subparsers) -> None:
                    "default a temporary folder, deleted at the end")
     p.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--compute", choices=("auto", "fixed"), default="auto",
+                   help="auto (default): this machine's calibrated compute plan, as `cloudstudio train` uses; "
+                        "fixed: what the preset's config says (nerf/compute.py)")
+    p.add_argument("--calibrate", action="store_true", help="with --compute auto: measure the plan again first")
     p.add_argument("--no-render-times", action="store_true", help="skip the render-time measurement")
     p.add_argument("--vs", choices=("nerfstudio",), default=None,
                    help="also run nerfstudio 1.1.5's nerfacto on the same data (bench/install_nerfstudio.sh)")
@@ -224,11 +228,12 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
                image_scale: float, eval_rays: int | None = None, at_steps: set[int] | None = None,
                schedule: bool = True, report_at: list[float] | None = None,
                at_minutes: list[dict] | None = None,
-               max_views: int | None = None, pixels: str | None = None
+               max_views: int | None = None, pixels: str | None = None, plan=None
                ) -> tuple[object, object, list[list[float]], float]:
     """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds).
     Each mark of ``report_at`` (minutes) appends a full held-out evaluation to ``at_minutes``.
-    ``pixels``: "uniform" or "error" overrides the preset's pixel sampling (None: the preset's)."""
+    ``pixels``: "uniform" or "error" overrides the preset's pixel sampling (None: the preset's).
+    ``plan``: a ComputePlan, "auto" (this machine's calibrated one) or None (the config's)."""
     from cloudstudio.nerf.evaluate import evaluate_views
     from cloudstudio.nerf.trainer import TrainConfig, Trainer
 
@@ -239,13 +244,16 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
         cfg.model.pixel_sampling.mode = pixels
     if eval_rays is not None:
         cfg.eval_rays = eval_rays
-    trainer = Trainer(cfg, train, held, None)
+    if isinstance(plan, str):
+        from cloudstudio.nerf.compute import plan_for
+        plan = plan_for(cfg.model, device, report=lambda text: print(text, file=sys.stderr))
+    trainer = Trainer(cfg, train, held, None, plan=plan)
     warm = _warm_up(trainer)
     dt = minutes * 60 / CURVE_POINTS if (schedule and minutes is not None) else math.inf
     dn = max(1, math.ceil(max_steps / CURVE_POINTS)) if (schedule and max_steps is not None) else math.inf
 
     def report(minutes: float) -> None:
-        scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk, max_views=max_views)
+        scores = evaluate_views(trainer.model, held, trainer.model.cfg.eval_num_rays_per_chunk, max_views=max_views)
         at_minutes.append({"minutes": minutes, "step": trainer.step_count,
                            "train_seconds": round(trainer.train_seconds, 3),
                            "test_psnr": scores.mean_psnr, "test_ssim": scores.mean_ssim, "load": _loadavg()})
@@ -324,12 +332,21 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
         raise InputError(f"--max-test-views {max_views}: at least one view must be scored.",
                          "Pass a positive number, or leave it out to score every held-out view.")
     at_minutes: list[dict] = []
+    from cloudstudio.nerf.machine import describe
+    compute = getattr(args, "compute", "fixed")
+    plan = None
+    if compute == "auto":
+        from cloudstudio.nerf.compute import plan_for
+        from cloudstudio.nerf.config import preset
+        plan = plan_for(preset(args.preset), args.device, recalibrate=getattr(args, "calibrate", False),
+                        report=lambda text: print(text, file=sys.stderr))
     load_before = _loadavg()
+    machine = describe()
     trainer, summary, points, warm = train_ours(args.preset, train, held, args.minutes, args.max_steps,
                                                 args.device, scale, eval_rays, report_at=report_at,
                                                 at_minutes=at_minutes, max_views=max_views,
-                                                pixels=getattr(args, "pixels", None))
-    scores = evaluate_views(trainer.model, held, trainer.cfg.model.eval_num_rays_per_chunk, max_views=max_views)
+                                                pixels=getattr(args, "pixels", None), plan=plan)
+    scores = evaluate_views(trainer.model, held, trainer.model.cfg.eval_num_rays_per_chunk, max_views=max_views)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     intr = held.intrinsics[0]
     result = {"scene": args.scene, "preset": args.preset, "test_psnr": scores.mean_psnr,
@@ -345,7 +362,8 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
               "peak_rss_mb": round(rss, 1), "torch_threads": _torch_threads(),
               "eval_rays": trainer.cfg.eval_rays, "seed": trainer.cfg.seed,
               "preset_config": dataclasses.asdict(trainer.cfg.model), "nerf_source_sha256": source_sha,
-              "load": {"before": load_before, "after_ours": _loadavg()}}
+              "load": {"before": load_before, "after_ours": _loadavg()},
+              "machine": machine, "compute": compute, "compute_plan": trainer.plan.to_dict()}
     if report_at:
         result["at_minutes"] = at_minutes
     if not getattr(args, "no_render_times", False):

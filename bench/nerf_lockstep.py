@@ -239,7 +239,8 @@ def main(args) -> int:
           f"nerfstudio {rec['seconds']['nerfstudio']}")
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rec, indent=2) + "\n")
+    from cloudstudio.bench.machine_record import with_machine
+    path.write_text(json.dumps(with_machine(rec), indent=2) + "\n")
     print(f"wrote {path}", file=sys.stderr)
     return 0
 

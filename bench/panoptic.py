@@ -263,6 +263,7 @@ def main(args) -> int:
     path = (Path(args.json) if getattr(args, "json", None)
             else Path(__file__).resolve().parent / "results" / f"panoptic-{args.scene}{suffix}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rec, indent=2, default=float) + "\n")
+    from cloudstudio.bench.machine_record import with_machine
+    path.write_text(json.dumps(with_machine(rec), indent=2, default=float) + "\n")
     print(f"wrote {path}", file=sys.stderr)
     return 0

@@ -347,6 +347,7 @@ def main(args) -> int:
               f"bbox {rec.get('main_bbox_size_radii')} radii; {rec['seconds']:.1f} s after training "
               f"(PSNR {rec['train']['eval_psnr']})")
         path = Path(__file__).resolve().parent / "results" / f"panoptic-real-{name}.json"
-        path.write_text(json.dumps(rec, indent=2, default=float) + "\n")
+        from cloudstudio.bench.machine_record import with_machine
+        path.write_text(json.dumps(with_machine(rec), indent=2, default=float) + "\n")
         print(f"wrote {path}", file=sys.stderr)
     return 0

@@ -256,6 +256,7 @@ def main(args) -> int:
     print_table(rec)
     path = Path(args.json) if args.json else Path(__file__).resolve().parent / "results" / f"sfm-{args.scene}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rec, indent=2) + "\n")
+    from cloudstudio.bench.machine_record import with_machine
+    path.write_text(json.dumps(with_machine(rec), indent=2) + "\n")
     print(f"wrote {path}", file=sys.stderr)
     return 0

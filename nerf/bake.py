@@ -297,7 +297,12 @@ def make_watertight(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray
     props = np.hstack([verts, colors]).astype(np.float32)
     mesh = manifold3d.Mesh(vert_properties=props, tri_verts=faces.astype(np.uint32))
     mesh.merge()  # weld vertices that share a position (marching cubes emits per-block copies)
-    m = manifold3d.Manifold(mesh)
+    try:
+        m = manifold3d.Manifold(mesh)
+    except Exception as exc:  # manifold3d >= 4 raises ManifoldError("Not manifold") instead of a status
+        if type(exc).__name__ != "ManifoldError":
+            raise
+        return verts, faces, colors, False
     if m.status() != manifold3d.Error.NoError or m.is_empty():
         return verts, faces, colors, False
     out = m.to_mesh()

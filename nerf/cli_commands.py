@@ -47,6 +47,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--no-early-stop", action="store_true", help="do not stop when held-out PSNR plateaus")
     p.add_argument("--fresh", action="store_true", help="discard an existing model and start over")
     p.add_argument("--final-eval", action="store_true", help="PSNR and SSIM of every held-out view at the end")
+    p.add_argument("--calibrate", action="store_true",
+                   help="measure again how to compute fastest on this machine (bf16 heads, threads, render "
+                   "chunk, kernels; a few seconds) instead of the cached choice; `cloudstudio doctor` shows it")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -126,8 +129,11 @@ def train_stage(project: Path, trainer, cfg, resumed: bool, who: str = "train"):
             proj.close_log()
 
 
-def build_trainer(project: Path, cfg, control=None):
-    """Trainer for a project: its scene, train/held-out split, model frame and model folder."""
+def build_trainer(project: Path, cfg, control=None, plan="auto", recalibrate: bool = False, report=None):
+    """Trainer for a project: its scene, train/held-out split, model frame and model folder.
+    ``plan``: "auto" = this machine's calibrated ComputePlan (nerf/compute.py plan_for: cached,
+    measured on first use or with ``recalibrate``; ``report(text)`` hears the choice), None =
+    what the config says, or a ComputePlan."""
     from cloudstudio.nerf.data import RayDataset, load_project_scene, model_similarity
     from cloudstudio.nerf.trainer import Trainer
 
@@ -135,7 +141,10 @@ def build_trainer(project: Path, cfg, control=None):
     to_model = model_similarity(scene)
     train = RayDataset(scene, scene.train_indices, to_model, cfg.image_scale)
     held = RayDataset(scene, scene.test_indices, to_model, cfg.image_scale) if scene.test_indices else None
-    return Trainer(cfg, train, held, project / "model", control)
+    if isinstance(plan, str):
+        from cloudstudio.nerf.compute import plan_for
+        plan = plan_for(cfg.model, cfg.device, recalibrate=recalibrate, report=report)
+    return Trainer(cfg, train, held, project / "model", control, plan=plan)
 
 
 class _ProgressBar:
@@ -188,7 +197,7 @@ def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
     print(f"Stopped ({summary.reason.value}) at step {summary.steps} after {summary.seconds / 60:.1f} min "
           f"of training; held-out PSNR {psnr}. Model: {model_dir}")
     record = {"reason": summary.reason.value, "steps": summary.steps, "train_seconds": round(summary.seconds, 1),
-              "eval_psnr": summary.eval_psnr, "preset": trainer.cfg.preset}
+              "eval_psnr": summary.eval_psnr, "preset": trainer.cfg.preset, "compute_plan": trainer.plan.to_dict()}
     timed = trainer.step_seconds[4:]  # the first steps include one-off allocation and warm-up
     if timed:
         import statistics
@@ -220,7 +229,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.fresh and model_dir.exists():
         shutil.rmtree(model_dir)
     cfg = _train_config(args, model_dir)
-    trainer = build_trainer(project, cfg, TrainControl())
+    trainer = build_trainer(project, cfg, TrainControl(), recalibrate=getattr(args, "calibrate", False),
+                            report=lambda text: print(text, file=sys.stderr))
     resumed = trainer.resume()
     print(f"{'Resuming at step ' + str(trainer.step_count) if resumed else 'Starting'}: preset {cfg.preset}, "
           f"method {cfg.method}, scene fit {trainer.fit.reasons or 'nerfacto defaults'}, "

@@ -56,7 +56,8 @@ class FieldConfig:
     # not nerfstudio's (tcnn runs its MLPs in fp16 on a GPU): the MLP heads named here ("density",
     # "color") run under CPU bf16 autocast (oneDNN/AMX GEMMs; inputs cast to bf16, outputs back to
     # float32 for the renderer; hash grid, SH and proposal MLPs stay float32). CPU only: other
-    # devices ignore it. Off in nerfacto; cpu-fast's choice is measured in _cpu_fast's docstring.
+    # devices ignore it. Off in every preset: it is what a run uses without a compute plan; with
+    # one (every product entry point: nerf/compute.py) the machine's calibrated plan decides.
     mlp_bf16: tuple[Literal["density", "color"], ...] = ()
     # "unit": SH of the unit view direction (tcnn's basis, what nerfacto means). "nerfstudio-torch":
     # what nerfstudio 1.1.5's torch implementation computes instead, SH of (d + 1) / 2 (the shift
@@ -328,24 +329,10 @@ def _cpu_fast() -> NerfactoConfig:
     nerf-bench-room-cpu-fast-5min.json, load 3.0 -> 1.5): 3620 steps, 31.07 dB / SSIM 0.922,
     12.7 K rays/s, peak RSS 674 MB.
 
-    bf16 MLP heads (``field.mlp_bf16``, after the fused kernels; 2 torch threads, nice 19).
-    Throughput: `python /tmp/p3b/bf16_ab.py 30`, one trainer, the modes alternating in turns of 2
-    consecutive steps (this early the proposal nets get gradients every other step, so one-step
-    turns give each mode one parity only: /tmp/p3/train_ab.py's 1-step alternation is biased that
-    way), median of 30 turns, load 0.8-1.1 (a run at load 1.9-3.3 gave the same order: 82.5,
-    85.2, 76.3, 73.8 ms). Quality: `python /tmp/p3b/quality.py SPEC@SEED ...` (600 steps back to
-    back, the 20 held-out views, load 2-5.5), PSNR / SSIM:
-
-    | mlp_bf16             | ms/step | rays/s | seed 0 PSNR / SSIM | seed 1 PSNR / SSIM |
-    |----------------------|---------|--------|--------------------|--------------------|
-    | () float32           | 67.7    | 15133  | 23.903 / 0.635     | 24.381 / 0.668     |
-    | ("density",)         | 66.4    | 15424  |                    |                    |
-    | ("color",)           | 63.1    | 16239  | 23.720 / 0.630     |                    |
-    | ("density", "color") | 60.8    | 16829  | 23.488 / 0.610     | 24.668 / 0.683     |
-
-    Both heads fail the 0.2 dB rule at seed 0 (-0.42 dB; +0.29 at seed 1: the seed-to-seed spread
-    of one 600-step run is as large), density alone does not speed up, so cpu-fast takes the
-    colour head only (+7 % rays/s, -0.18 dB at seed 0).
+    bf16 MLP heads (``field.mlp_bf16``) are not part of the preset: a bf16 colour head was +7 %
+    rays/s on an AMX machine and about 5x slower on AVX2-only CPUs, so the per-machine
+    calibration (nerf/calibrate.py) decides them with the threads, the render chunk and the
+    kernels; `cloudstudio bench calibration` compares its choice with the fixed choices.
     """
     cfg = NerfactoConfig()
     cfg.train_num_rays_per_batch = 1024
@@ -360,7 +347,8 @@ def _cpu_fast() -> NerfactoConfig:
     # 2 threads, load 2.6-3.4; /tmp/nf/chunk.py)
     cfg.eval_num_rays_per_chunk = 1024
     cfg.mixed_precision = False
-    cfg.field.mlp_bf16 = ("color",)  # measured above
+    # float32 heads: bf16 is a question of how to compute on a given CPU, which the per-machine
+    # calibration answers (nerf/compute.py; it turns the colour head to bf16 where that is faster)
     return cfg
 
 

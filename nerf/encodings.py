@@ -18,8 +18,8 @@ All levels share one parameter ``table`` (sum of level sizes, F), init U(-1e-4, 
 the 8 corners) that tests compare with on outputs and gradients. tcnn is not available on
 these CPUs; ``backend`` picks the implementation: "torch" (this file, the reference), "cpp"
 (nerf/hashgrid_cpp.py, a compiled OpenMP kernel with the same numbers; raises if it cannot be
-built) or "auto" (cpp for CPU float32/float64 inputs when it builds, else torch, with one
-logged warning if the build fails).
+built) or "auto" (cpp for CPU float32/float64 inputs when it builds and the kernel switch,
+nerf/kernels.py, is on "fast"; else torch, with one logged warning if the build fails).
 
 Spherical harmonics
 -------------------
@@ -109,7 +109,8 @@ class HashGridEncoding(nn.Module):
             from cloudstudio.nerf import hashgrid_cpp
             if self.backend == "cpp":
                 return hashgrid_cpp.hash_grid_cpp(self, x)
-            if hashgrid_cpp.supports(x, self.table):
+            from cloudstudio.nerf import kernels
+            if kernels.fast() and hashgrid_cpp.supports(x, self.table):
                 if hashgrid_cpp.load_extension() is not None:
                     return hashgrid_cpp.hash_grid_cpp(self, x)
                 if not _warned:

@@ -1,8 +1,9 @@
 """Export a trained project's whole scene: a point cloud (PLY) or a mesh (OBJ / PLY / GLB).
 
 ``export_scene(project, what, fmt)`` loads PROJECT/model (TrainedModel.load), takes the project's
-training cameras (nerf.data.load_project_scene; ``views`` evenly spaced ones when given), bakes
-(nerf.bake) and writes (io.export) to PROJECT/exports/scene-<what>.<fmt> unless ``out`` says
+training cameras (nerf.data.load_project_scene; ``views`` evenly spaced ones when given), renders
+them at the resolution the voxel needs (``export_scale``: rendering is nearly all of an export's
+time on a CPU), bakes (nerf.bake) and writes (io.export) to PROJECT/exports/scene-<what>.<fmt> unless ``out`` says
 otherwise. Capture coordinates throughout (the frame of the project's cameras).
 
 ``progress(stage, done, total)``: stage is "render:Rendering views" while views render (done =
@@ -31,14 +32,62 @@ class ExportCancelled(Exception):
 
 @dataclass(frozen=True)
 class ExportSettings:
-    """views: None = every training view; scale: render resolution factor; voxel: None = from
-    the scene extent (nerf.bake.BakeConfig); device: auto | cpu | cuda."""
+    """views: None = every training view; scale: render resolution factor, None = what the voxel
+    needs (``export_scale``); voxel: None = from the scene extent (nerf.bake.BakeConfig);
+    device: auto | cpu | cuda."""
 
     views: int | None = 40
-    scale: float = 0.5
+    scale: float | None = None
     voxel: float | None = None
     min_accumulation: float = 0.9
     device: str = "auto"
+
+
+# the render scale the voxel needs (export_scale): a coarse probe of a few views first
+PROBE_SCALE = 1 / 8
+PROBE_VIEWS = 5
+MIN_SCALE, MAX_SCALE = 1 / 8, 0.5  # 0.5 was the fixed default before: never finer than that
+
+
+def export_scale(tm, cams: Sequence[tuple], voxel: float | None, min_accumulation: float = 0.9,
+                 cancel: threading.Event | None = None) -> tuple[float, float]:
+    """-> (render scale, voxel): the coarsest resolution at which a pixel's footprint at the
+    scene's median distance is no larger than the voxel (TSDF fusion and the voxel-averaged
+    point cloud keep nothing finer than a voxel, so finer pixels only cost time). The median
+    distance, and the voxel when not given (nerf.bake.default_voxel), come from a probe render
+    of PROBE_VIEWS views at PROBE_SCALE. Footprint of a pixel at distance t, rendered at scale
+    s of focal length f (pixels): t / (f s), so s = t_median / (f voxel), clipped to
+    [MIN_SCALE, MAX_SCALE]."""
+    from cloudstudio.nerf.bake import BakeConfig, _views_points, default_voxel, render_rgbd
+
+    probe_cams = [cams[k] for k in np.linspace(0, len(cams) - 1, min(PROBE_VIEWS, len(cams))).round().astype(int)]
+    probe = render_rgbd(tm, probe_cams, PROBE_SCALE, cancel)
+    if probe is None:
+        raise ExportCancelled()
+    cfg = BakeConfig()
+    if voxel is None:
+        voxel = default_voxel(_views_points(probe, min_accumulation, cfg.depth_edge)[0], cfg.voxel_fraction)
+    dist = np.concatenate([v.distance[(v.accumulation >= min_accumulation) & np.isfinite(v.distance)] for v in probe])
+    if len(dist) == 0:
+        return MAX_SCALE, voxel
+    focal = float(np.median([min(intr.fx, intr.fy) for intr, _ in cams]))
+    scale = float(np.median(dist)) / (focal * voxel)
+    return float(np.clip(scale, MIN_SCALE, MAX_SCALE)), voxel
+
+
+def render_export_views(tm, cams: Sequence[tuple], settings: ExportSettings, progress: StageProgress | None = None,
+                        cancel: threading.Event | None = None, voxel: float | None = None):
+    """-> (RGB-D views, scale, voxel or None) of ``cams`` at ``settings.scale`` (None: ``export_scale``)."""
+    from cloudstudio.nerf.bake import render_rgbd
+
+    voxel = voxel if voxel is not None else settings.voxel
+    scale = settings.scale
+    if scale is None:
+        scale, voxel = export_scale(tm, cams, voxel, settings.min_accumulation, cancel)
+    rgbd = render_rgbd(tm, cams, scale, cancel, _render_progress(progress))
+    if rgbd is None or (cancel is not None and cancel.is_set()):
+        raise ExportCancelled()
+    return rgbd, scale, voxel
 
 
 def require_model(project: Path | str) -> Path:
@@ -91,25 +140,23 @@ def bake_scene_all(project: Path | str, whats: Sequence[str], settings: ExportSe
                    progress: StageProgress | None = None, cancel: threading.Event | None = None):
     """-> ({what: BakedCloud | BakedMesh}, cameras): the views are rendered once for all ``whats``
     (rendering is nearly all of an export's time on a CPU)."""
-    from cloudstudio.nerf.bake import cloud_from_views, mesh_from_views, render_rgbd
+    from cloudstudio.nerf.bake import cloud_from_views, mesh_from_views
 
     s = settings
     tm = load_trained(project, s.device)
     cams = project_cameras(project, s.views)
-    rgbd = render_rgbd(tm, cams, s.scale, cancel, _render_progress(progress))
-    if rgbd is None or (cancel is not None and cancel.is_set()):
-        raise ExportCancelled()
+    rgbd, _scale, voxel = render_export_views(tm, cams, s, progress, cancel)
     out = {}
     for what in whats:
         stage = "fuse:Building the mesh" if what == "mesh" else "fuse:Cleaning the points"
         if progress is not None:
             progress(stage, 0, 1)
         if what == "mesh":
-            out[what] = mesh_from_views(rgbd, s.min_accumulation, s.voxel, cancel=cancel)
+            out[what] = mesh_from_views(rgbd, s.min_accumulation, voxel, cancel=cancel)
             if out[what] is None:
                 raise ExportCancelled()
         else:
-            out[what] = cloud_from_views(rgbd, s.min_accumulation, s.voxel)
+            out[what] = cloud_from_views(rgbd, s.min_accumulation, voxel)
         if progress is not None:
             progress(stage, 1, 1)
     return out, cams

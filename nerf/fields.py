@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cloudstudio.nerf import raykernels
+from cloudstudio.nerf import kernels, raykernels
 from cloudstudio.nerf.activations import trunc_exp
 from cloudstudio.nerf.config import MLP_BF16_HEADS, FieldConfig, ProposalNetConfig
 from cloudstudio.nerf.contraction import contract, to_unit_cube
@@ -73,7 +73,7 @@ def run_mlp(net: nn.Module, x: torch.Tensor, bf16: bool = False) -> torch.Tensor
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return net(x).to(x.dtype)
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in net.parameters()))
-    if not _FUSED_LINEAR or needs_grad or x.device.type != "cpu" or x.dtype != torch.float32 or x.shape[0] == 0:
+    if not _FUSED_LINEAR or not kernels.fast() or needs_grad or x.device.type != "cpu" or x.dtype != torch.float32 or x.shape[0] == 0:
         return net(x)
     layers = list(net) if isinstance(net, nn.Sequential) else [net]
     h = x.contiguous()
@@ -131,10 +131,15 @@ class NerfactoField(nn.Module):
         self.embedding_appearance = nn.Embedding(max(num_images, 1), self.appearance_dim) if self.appearance_dim else None
         in_color = cfg.sh_degree**2 + cfg.geo_feat_dim + self.appearance_dim
         self.mlp_head = mlp(in_color, 3, cfg.hidden_dim_color, cfg.num_layers_color)
-        unknown = sorted(set(cfg.mlp_bf16) - set(MLP_BF16_HEADS))
+        self.set_bf16_heads(cfg.mlp_bf16)
+
+    def set_bf16_heads(self, heads) -> None:
+        """Run the MLP heads named in ``heads`` (some of MLP_BF16_HEADS) under CPU bf16 autocast
+        from now on (how to compute, not what: the weights stay float32; nerf/compute.py)."""
+        unknown = sorted(set(heads) - set(MLP_BF16_HEADS))
         if unknown:
             raise ValueError(f"mlp_bf16 names unknown MLP heads {unknown}; use some of {MLP_BF16_HEADS}")
-        self.bf16_density, self.bf16_color = "density" in cfg.mlp_bf16, "color" in cfg.mlp_bf16
+        self.bf16_density, self.bf16_color = "density" in heads, "color" in heads
 
     def density(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(density (...), geo features (..., geo_feat_dim)) at positions (..., 3)."""

@@ -4,7 +4,8 @@ Each replaces a chain of small torch ops with one pass over the rays (points), f
 torch code is the reference and stays the path for CUDA, gradients and machines without a
 compiler. ``usable(*tensors)`` says whether the kernels take these inputs: the extension loaded
 (nerf/hashgrid_cpp.py builds both into one module), every tensor a CPU float32/float64 tensor of
-one dtype that needs no gradient (autograd is off or none of them requires grad).
+one dtype that needs no gradient (autograd is off or none of them requires grad), and the
+kernel switch (nerf/kernels.py) on "fast".
 
 Why: a cpu-fast 80x60 render ran ~130 small torch ops per 1024-ray chunk in the sampler alone;
 each is a separate OpenMP fork/join and memory pass, and on a shared 2-core machine every join
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from cloudstudio.nerf import hashgrid_cpp
+from cloudstudio.nerf import hashgrid_cpp, kernels
 
 _MODES = {"linf": 0, "l2": 1, "none": 2}
 
@@ -28,6 +29,8 @@ _MODES = {"linf": 0, "l2": 1, "none": 2}
 def usable(*tensors: torch.Tensor) -> bool:
     """True when the fused kernels can take ``tensors`` (see the module docstring)."""
     first = tensors[0]
+    if not kernels.fast():
+        return False
     if first.device.type != "cpu" or first.dtype not in (torch.float32, torch.float64):
         return False
     grad = torch.is_grad_enabled()

@@ -59,19 +59,33 @@ class TrainedModel:
         return next(self.model.parameters()).device
 
     @classmethod
-    def load(cls, model_dir: Path | str, device: str = "auto") -> TrainedModel:
-        """The latest checkpoint of model_dir (PROJECT/model)."""
+    def load(cls, model_dir: Path | str, device: str = "auto", plan="auto") -> TrainedModel:
+        """The latest checkpoint of model_dir (PROJECT/model). ``plan``: "auto" renders with this
+        machine's ComputePlan (nerf/compute.py: bf16 heads and render chunk; the process's
+        threads are left alone), None with the checkpoint config's own settings."""
         from cloudstudio.nerf.trainer import resolve_device
         dev = resolve_device(device)
-        return cls.from_state(ckpt.load_checkpoint(model_dir, map_location=str(dev)), dev,
-                              f"{model_dir}/{ckpt.CHECKPOINT_NAME}")
+        tm = cls.from_state(ckpt.load_checkpoint(model_dir, map_location=str(dev)), dev,
+                            f"{model_dir}/{ckpt.CHECKPOINT_NAME}")
+        return tm.with_plan(plan, device)
 
     @classmethod
-    def load_file(cls, path: Path | str, device: str = "auto") -> TrainedModel:
+    def load_file(cls, path: Path | str, device: str = "auto", plan="auto") -> TrainedModel:
         """A model state file (a checkpoint, or a training process's snapshot, nerf.train_process)."""
         from cloudstudio.nerf.trainer import resolve_device
         dev = resolve_device(device)
-        return cls.from_state(ckpt.load_state_file(path, map_location=str(dev)), dev, str(path))
+        return cls.from_state(ckpt.load_state_file(path, map_location=str(dev)), dev, str(path)).with_plan(plan, device)
+
+    def with_plan(self, plan="auto", device: str = "auto") -> TrainedModel:
+        """Apply ``plan`` ("auto": plan_for this model's config on ``device``; None: nothing) to
+        the model (not the process); -> self."""
+        if plan is None:
+            return self
+        from cloudstudio.nerf.compute import apply_plan, plan_for
+        if isinstance(plan, str):
+            plan = plan_for(self.model.cfg, device)
+        apply_plan(plan, self.model, process=False)
+        return self
 
     @classmethod
     def from_state(cls, state: dict, dev: torch.device, where: str) -> TrainedModel:

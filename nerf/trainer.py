@@ -33,6 +33,10 @@ proposal annealing, update schedule and occupancy-grid updates are registered th
 ``mixed_precision`` is not applied: everything runs in float32 except the MLP heads named in
 ``model.field.mlp_bf16`` (CPU bf16 autocast, off by default; DESIGN section 4 asks for bf16, not
 fp16, where mixed precision is used; its measured effect is in nerf/config.py's _cpu_fast).
+Compute plan: ``Trainer(..., plan=ComputePlan)`` (nerf/compute.py; the stage entry point
+``build_trainer`` passes the machine's calibrated one) sets how the model is computed here
+(bf16 heads, threads, render chunk, kernels) without touching the saved config; no plan keeps
+the config's own ``field.mlp_bf16`` and chunk.
 Timing: ``run`` first calls ``warm_up`` (one untimed forward/backward that loads the C++ kernel),
 so ``train_seconds`` and ``step_seconds`` hold training steps only.
 
@@ -199,7 +203,8 @@ class Trainer:
     """Trains one NerfactoModel on ``train_data``; ``eval_data`` (held-out views) drives early stop."""
 
     def __init__(self, cfg: TrainConfig, train_data: RayDataset, eval_data: RayDataset | None = None,
-                 model_dir: Path | str | None = None, control: TrainControl | None = None) -> None:
+                 model_dir: Path | str | None = None, control: TrainControl | None = None,
+                 plan=None) -> None:
         self.cfg = cfg
         self.train_data, self.eval_data = train_data, eval_data
         self.model_dir = None if model_dir is None else Path(model_dir)
@@ -215,6 +220,11 @@ class Trainer:
         aabb = None if self.fit.aabb is None else torch.tensor(self.fit.aabb, dtype=torch.float32).reshape(2, 3)
         self.model = NerfactoModel(self.model_cfg, num_images=len(train_data), aabb=aabb).to(self.device)
         self.model.train()
+        # how to compute (nerf/compute.py): None keeps what the config says, for this process too
+        from cloudstudio.nerf.compute import apply_plan, fixed_plan
+        self.plan = fixed_plan(self.model_cfg) if plan is None else plan
+        if plan is not None:
+            apply_plan(plan, self.model)
         self.optimizers = build_optimizers(self.model.param_groups(), cfg.model.optim)
         self.batch_rng = torch.Generator().manual_seed(cfg.seed)  # pixel choice (CPU: images live there)
         ps = cfg.model.pixel_sampling
@@ -378,7 +388,7 @@ class Trainer:
         """PSNR (dB) of the fixed held-out rays (eval mode: average appearance, no pose refinement)."""
         b = self._eval_batch.to(self.device)
         rays = self.model.make_rays(b.origins, b.directions, None)
-        out = render_in_chunks(self.model, rays, self.cfg.model.eval_num_rays_per_chunk)
+        out = render_in_chunks(self.model, rays, self.model.cfg.eval_num_rays_per_chunk)
         return psnr_from_mse(float(torch.mean((out.rgb - b.rgb) ** 2)))
 
     def warm_up(self) -> float:

@@ -51,7 +51,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--object", type=int, default=None, metavar="ID",
                    help="export only this object (ids: `cloudstudio segment` lists them)")
     p.add_argument("--views", type=int, default=d.views, help=f"training views to bake from (default {d.views}; 0 = all)")
-    p.add_argument("--scale", type=float, default=d.scale, help=f"render resolution factor (default {d.scale})")
+    p.add_argument("--scale", type=float, default=d.scale,
+                   help="render resolution factor (default: what the voxel size needs, at most 0.5)")
     p.add_argument("--voxel", type=float, default=None, help="voxel size in capture units (default: from extent)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -64,6 +65,15 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     fmt = args.fmt or (format_of(args.out) if args.out else "ply")
     check_export(args.what, fmt)
+    from cloudstudio.io.errors import InputError
+    if args.scale is not None and not 0 < args.scale <= 2:
+        raise InputError(f"--scale {args.scale} is out of range.", "Use a factor above 0 and at most 2, "
+                         "or leave it out to render at the resolution the voxel size needs.")
+    if args.voxel is not None and not args.voxel > 0:
+        raise InputError(f"--voxel {args.voxel} must be a positive size in capture units.",
+                         "Leave it out to take it from the scene's extent.")
+    if args.views is not None and args.views < 0:
+        raise InputError(f"--views {args.views} is negative.", "Give a number of views, or 0 for all of them.")
     settings = ExportSettings(views=args.views or None, scale=args.scale, voxel=args.voxel, device=args.device)
     from cloudstudio.io.progress_bars import StageBars
     bars = StageBars(not args.quiet)
@@ -134,11 +144,11 @@ def object_masks(scene, obj_id: int, views) -> list[np.ndarray]:
 def bake_object(project: Path | str, obj_id: int, what: str, settings, progress=None,
                 cancel: threading.Event | None = None):
     """-> BakedCloud | BakedMesh of one labelled object (module docstring)."""
-    from cloudstudio.nerf.bake import cloud_from_views, mesh_from_views, render_rgbd
+    from cloudstudio.nerf.bake import cloud_from_views, mesh_from_views
     from cloudstudio.nerf.export import (
-        ExportCancelled,
         load_trained,
         project_cameras,
+        render_export_views,
         require_model,
     )
 
@@ -147,14 +157,11 @@ def bake_object(project: Path | str, obj_id: int, what: str, settings, progress=
     check_object(scene, obj_id)
     tm = load_trained(project, settings.device)
     cams = object_cameras(project_cameras(project, None), scene.points(obj_id), settings.views)
-    render_progress = None if progress is None else (lambda d, t: progress("render:Rendering views", d, t))
-    views = render_rgbd(tm, cams, settings.scale, cancel, render_progress)
-    if views is None or (cancel is not None and cancel.is_set()):
-        raise ExportCancelled()
+    voxel = settings.voxel or _object_voxel(scene, obj_id)
+    views, _scale, voxel = render_export_views(tm, cams, settings, progress, cancel, voxel)
     stage = "fuse:Building the mesh" if what == "mesh" else "fuse:Cleaning the points"
     if progress is not None:
         progress(stage, 0, 1)
-    voxel = settings.voxel or _object_voxel(scene, obj_id)
     if what == "mesh":
         baked = mesh_from_views(views, settings.min_accumulation, voxel, masks=object_masks(scene, obj_id, views))
     else:

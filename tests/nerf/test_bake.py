@@ -226,6 +226,39 @@ def test_tsdf_mesh_of_an_open_surface_says_it_is_not_watertight() -> None:
     assert len(mesh_from_views(views, 0.9, 0.04, cfg_no_small).faces) <= len(mesh.faces)
 
 
+@pytest.mark.parametrize("shape", ["open_square", "box_without_lid"])
+def test_make_watertight_gives_back_a_non_manifold_mesh_unchanged(shape) -> None:
+    """manifold3d 3 returns a status for a non-manifold mesh, 4 raises ManifoldError: either way
+    make_watertight returns the input and False (the open surfaces every room scan has)."""
+    from cloudstudio.nerf.bake import make_watertight
+
+    if shape == "open_square":  # two triangles: every edge but the diagonal is a boundary
+        verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
+        faces = np.array([[0, 1, 2], [0, 2, 3]], np.int64)
+    else:  # a box without its lid: closed but for one square hole
+        import trimesh
+
+        box = trimesh.creation.box(extents=(1, 1, 1))
+        top = np.asarray(box.triangles_center)[:, 2] > 0.49
+        verts, faces = np.asarray(box.vertices, np.float64), np.asarray(box.faces, np.int64)[~top]
+    colors = np.full((len(verts), 3), 0.25)
+    v, f, c, closed = make_watertight(verts, faces, colors)
+    assert not closed
+    assert np.array_equal(v, verts) and np.array_equal(f, faces) and np.array_equal(c, colors)
+
+
+def test_make_watertight_closes_a_cube() -> None:
+    import trimesh
+    from cloudstudio.nerf.bake import make_watertight
+
+    box = trimesh.creation.box(extents=(2, 2, 2))
+    v, f, c, closed = make_watertight(np.asarray(box.vertices), np.asarray(box.faces, np.int64),
+                                      np.full((len(box.vertices), 3), 0.5))
+    assert closed and len(f) == 12
+    assert abs(trimesh.Trimesh(v, f, process=False).volume - 8.0) < 1e-6
+    assert np.allclose(c, 0.5, atol=1e-6)
+
+
 # ------------------------------------------------------------------------------ a real field
 def _tiny_trained_model():
     import torch

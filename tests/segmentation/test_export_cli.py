@@ -87,7 +87,9 @@ def test_object_point_cloud_holds_only_the_box(project) -> None:
     assert _run(root, "--object", 2, "--what", "pointcloud", "--voxel", 0.01, "-q") == 0
     out = read_point_cloud(root / "exports" / "object-2-pointcloud.ply")
     p = out["points"].astype(np.float64)
-    assert rendered == [8]  # the camera that cannot see the box was not rendered
+    # a probe of 5 views at 1/8 scale (the render scale the voxel needs), then the 8 views that
+    # see the box: the camera that cannot see it was not rendered
+    assert rendered == [5, 8]
     # points on the box (within a voxel: voxel averaging across its edges); the only others are
     # floor points hugging its base whose nearest label sample is a box one (the labels are
     # samples ~3 cm apart), so none lies further than that from the box
@@ -154,7 +156,7 @@ def test_several_scene_exports_render_the_views_once(project) -> None:
     from cloudstudio.nerf.export import export_scenes
     root, rendered = project
     paths = export_scenes(root, [("pointcloud", "ply"), ("mesh", "obj"), ("mesh", "glb")])
-    assert rendered == [len(_cameras())]  # one rendering pass for the three files
+    assert rendered == [5, len(_cameras())]  # the scale probe, then one rendering pass for the three files
     assert [p.name for p in paths] == ["scene-pointcloud.ply", "scene-mesh.obj", "scene-mesh.glb"]
     assert len(read_point_cloud(paths[0])["points"]) > 1000
     obj, glb = read_mesh(paths[1]), read_mesh(paths[2])

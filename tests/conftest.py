@@ -1,0 +1,15 @@
+"""Suite-wide settings.
+
+The per-machine calibration (nerf/compute.py) is off for the suite (CLOUDSTUDIO_COMPUTE=fixed):
+a test's numbers must not depend on what a timing on a loaded machine chose. Its own tests
+(tests/nerf/test_compute.py) switch it back on with a private cache folder. Child processes
+the tests start inherit both variables.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+os.environ.setdefault("CLOUDSTUDIO_COMPUTE", "fixed")
+os.environ.setdefault("CLOUDSTUDIO_CACHE_DIR", tempfile.mkdtemp(prefix="cloudstudio-test-cache-"))
