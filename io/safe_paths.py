@@ -24,7 +24,7 @@ from typing import Iterable
 
 from cloudstudio.io.errors import InputError
 
-MIN_IMAGE_SIDE = 16                 # px; smaller frames cannot be trained on
+MIN_IMAGE_SIDE = 8                  # px; smaller frames cannot be trained on (1x1 was seen)
 MAX_IMAGE_PIXELS = 100_000_000      # 100 MP; a bigger "photo" is a decompression bomb
 MAX_IMAGE_BYTES = 512 * 1024 * 1024  # one image file, read whole into memory at import
 IMAGE_FORMATS = ("PNG", "JPEG")     # what the loaders and the trainer read
