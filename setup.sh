@@ -19,11 +19,18 @@ fi
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null || PY=python3
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-.venv/bin/python -m pip install -q --upgrade pip setuptools wheel
+# Every Python package at the exact version CI tested (requirements.lock): a fresh machine gets
+# what passed, not whatever is newest today. CLOUDSTUDIO_UNLOCKED=1 skips the lock (the drift
+# check in .ci/run does, in a scratch venv).
+LOCK=(-c requirements.lock)
+[ "${CLOUDSTUDIO_UNLOCKED:-0}" = "1" ] && LOCK=()
+PIP=(.venv/bin/python -m pip install -q "${LOCK[@]}")
+"${PIP[@]}" --upgrade pip setuptools wheel
 # torch pinned to the CPU build that is on this kind of machine (an unpinned torch pulls CUDA).
-.venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[test]"
-# pyrender first, then PyOpenGL in a separate call (one resolver run falls back to pyrender 0.1.18).
-.venv/bin/python -m pip install -q "pyrender==0.1.45"
-.venv/bin/python -m pip install -q "PyOpenGL==3.1.10"
+"${PIP[@]}" "torch==2.13.0"
+"${PIP[@]}" -e ".[test]"
+# pyrender first, then PyOpenGL in a separate call (one resolver run falls back to pyrender 0.1.18);
+# neither is in the lock (pyrender declares PyOpenGL==3.1.0, which 3.1.10 then replaces).
+"${PIP[@]}" "pyrender==0.1.45"
+"${PIP[@]}" "PyOpenGL==3.1.10"
 echo "cloudstudio is set up: $(.venv/bin/cloudstudio --version)"

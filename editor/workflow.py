@@ -14,9 +14,10 @@ thread to pause, resume or cancel training.
 
 from __future__ import annotations
 
-import logging
 import json
+import logging
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,7 @@ class FlowResult:
     lines: list[str] = field(default_factory=list)
     exports: list[Path] = field(default_factory=list)
     train_record: dict = field(default_factory=dict)
+    export_seconds: float | None = None  # wall seconds of the exports (rendering the views included)
 
 
 def ensure_demo_project(out: Path, rebuild: bool = False, progress: Progress | None = None):
@@ -77,7 +79,7 @@ def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None
             logging.getLogger(__name__).warning("could not save the viewport proxy: %s", why)
         record.update({"reason": summary.reason.value, "steps": summary.steps,
                        "train_seconds": round(summary.seconds, 1), "eval_psnr": summary.eval_psnr,
-                       "preset": cfg.preset})
+                       "preset": cfg.preset, "compute_plan": trainer.plan.to_dict()})
         return dict(record)
 
 
@@ -103,10 +105,20 @@ def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = Fals
         psnr = "n/a" if rec.get("eval_psnr") is None else f"{rec['eval_psnr']:.2f} dB"
         result.lines.append(f"Trained:            {rec['steps']} steps, {rec['train_seconds'] / 60:.1f} min "
                             f"({rec['preset']}), held-out PSNR {psnr}")
+        if rec.get("train_seconds"):
+            from cloudstudio.nerf.config import preset as _preset
+            from cloudstudio.nerf.compute import ComputePlan
+            rays = _preset(rec["preset"]).train_num_rays_per_batch * rec["steps"] / rec["train_seconds"]
+            result.lines.append(f"Speed:              {rays:.0f} rays/s with "
+                                f"{ComputePlan.from_dict(rec['compute_plan']).describe()}")
     if exports and minutes > 0:
+        t0 = time.perf_counter()
         for path in export_project(project, progress=progress):
             result.exports.append(path)
             result.lines.append(f"Exported:           {path}")
+        result.export_seconds = round(time.perf_counter() - t0, 1)
+        result.lines.append(f"Export time:        {result.export_seconds:.1f} s "
+                            f"({DEMO_EXPORT_VIEWS} views rendered once for both files)")
     return result
 
 
@@ -117,4 +129,4 @@ def print_result(result: FlowResult) -> None:
 
 def summary_json(result: FlowResult) -> str:
     return json.dumps({"project": str(result.project), "exports": [str(p) for p in result.exports],
-                       "train": result.train_record}, indent=2)
+                       "export_seconds": result.export_seconds, "train": result.train_record}, indent=2)

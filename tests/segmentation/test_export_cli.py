@@ -161,3 +161,12 @@ def test_several_scene_exports_render_the_views_once(project) -> None:
     assert len(read_point_cloud(paths[0])["points"]) > 1000
     obj, glb = read_mesh(paths[1]), read_mesh(paths[2])
     assert len(obj.faces) == len(glb.faces) > 100
+
+
+@pytest.mark.parametrize("flags,what", [(["--scale", "0"], "--scale"), (["--scale", "30"], "--scale"),
+                                        (["--voxel", "-1"], "--voxel"), (["--views", "-3"], "--views")])
+def test_out_of_range_export_settings_are_refused_before_any_work(project, flags, what) -> None:
+    root, rendered = project
+    with pytest.raises(InputError, match=what):
+        _run(root, *flags, "-q")
+    assert rendered == [] and not (root / "exports").exists()
