@@ -19,7 +19,7 @@ never saw as LeaderChanged. Extra keys: pose_latency_ms_max and poses_over_100ms
 CPU (host + viewers: they share the process).
 
 --nat cone|symmetric runs the same figures through the network-namespace NAT lab
-(editor/session/natlab.py; needs root, iproute2, iptables, coturn): the host behind a cone NAT,
+(bench/natlab.py; needs root, iproute2, iptables, coturn): the host behind a cone NAT,
 every viewer behind a second cone NAT or a symmetric one, coturn (STUN+TURN) and the mailbox on
 the lab's wan bridge, each side in its own process (`ip netns exec`); latency is host send to
 viewer ShowPose on the kernel's one CLOCK_MONOTONIC, over the poses shown during the `--seconds`
@@ -184,7 +184,7 @@ async def run_bench(n_viewers: int, seconds: float, scene_mb: float, work: Path)
 
 def run_nat_bench(nat: str, n_viewers: int, seconds: float, scene_mb: float, work: Path) -> dict:
     """The figures through the NAT lab (module docstring); blocking, drives role processes."""
-    from cloudstudio.editor.session import natlab
+    from cloudstudio.bench import natlab
     side = {"cone": "c", "symmetric": "s"}[nat]
     lab = natlab.build_lab(work / "lab")
     try:
@@ -227,7 +227,7 @@ def run_nat_bench(nat: str, n_viewers: int, seconds: float, scene_mb: float, wor
 def main(args) -> int:
     nat = getattr(args, "nat", None)
     if nat:
-        from cloudstudio.editor.session.natlab import unavailable
+        from cloudstudio.bench.natlab import unavailable
         why = unavailable()
         if why:
             from cloudstudio.io.errors import InputError

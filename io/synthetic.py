@@ -44,13 +44,14 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from cloudstudio.io.cameras import Intrinsics
+from cloudstudio.io.geometry import backproject
 from cloudstudio.io.synthetic_layouts import make_room, make_room_spec
 from cloudstudio.io.synthetic_room import (CLASSES, LAYOUTS, Room, RoomObject, RoomSpec, build_room,
                                            mesh_from_trimesh)
 
 __all__ = ["CLASSES", "LAYOUTS", "Room", "RoomSpec", "make_room", "make_room_spec", "build_room",
            "default_intrinsics", "look_at", "camera_path", "RenderedViews", "iter_render", "render_views",
-           "Remove", "Move", "Add", "apply_edit", "render_edited", "backproject", "SceneConfig", "SceneFiles",
+           "Remove", "Move", "Add", "apply_edit", "render_edited", "SceneConfig", "SceneFiles",
            "named_scene", "room_from_gt", "write_scene"]
 
 ZNEAR, ZFAR = 0.05, 50.0  # 24-bit depth: z-resolution ~ z^2 * 1.2e-6 m, 3e-5 m at 5 m
@@ -335,15 +336,6 @@ def _gt_json(cfg: SceneConfig, room: Room, intr: Intrinsics, c2w: np.ndarray, te
             "stuff_mesh": "meshes/stuff.ply"}
 
 
-def backproject(depth: np.ndarray, c2w: np.ndarray, intr: Intrinsics, stride: int = 1) -> np.ndarray:
-    """World points (M, 3) of the hit pixel centres on a ``stride`` grid, in row-major order."""
-    v, u = np.mgrid[stride // 2:intr.height:stride, stride // 2:intr.width:stride]
-    z = depth[v, u]
-    hit = z > 0
-    cam = np.stack([(u + 0.5 - intr.cx) / intr.fx * z, (v + 0.5 - intr.cy) / intr.fy * z, z], -1)[hit]
-    return cam @ c2w[:3, :3].T + c2w[:3, 3]
-
-
 def _transforms_json(intr: Intrinsics, c2w: np.ndarray, test: list[int]) -> dict:
     from cloudstudio.io.cameras import opencv_to_opengl
 
@@ -382,12 +374,12 @@ def _write_frames(tmp: Path, room: Room, c2w: np.ndarray, intr: Intrinsics, cfg:
         raise RuntimeError("OpenCV cannot open an mp4v VideoWriter (FFmpeg backend missing?)")
     n_train = max(1, len(c2w) - len(test))
     stride = max(1, round(math.sqrt(intr.width * intr.height * n_train / 60000)))  # ~60k points
-    grid = (slice(stride // 2, None, stride),) * 2  # the pixels backproject() samples
+    grid = (slice(stride // 2, None, stride),) * 2  # the pixels backproject(..., stride) samples
     points, colors = [], []
     try:
         for i, (rgb, depth, inst, sem) in enumerate(iter_render(room, c2w, intr)):
             if i not in test:  # ground-truth surface samples for initialisation / bounds
-                points.append(backproject(depth, c2w[i], intr, stride))
+                points.append(backproject(depth, intr, c2w[i], stride))
                 colors.append(rgb[grid][depth[grid] > 0])
             bgr = np.ascontiguousarray(rgb[..., ::-1])
             cv2.imwrite(str(tmp / "images" / f"{i:05d}.png"), bgr)

@@ -37,7 +37,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from cloudstudio.io.cameras import Intrinsics, pixel_rays
+from cloudstudio.io.cameras import Intrinsics
+from cloudstudio.io.geometry import (  # noqa: F401 (distance_to_z: imported from here by others)
+    backproject_distance,
+    default_voxel,
+    distance_to_z,
+    face_cameras,
+)
 
 # Idle OpenMP workers must sleep: spinning made Open3D's TSDF integration ~130x slower on the
 # shared 2-core machine (measured in segmentation/fusion.py). Read once, when libgomp loads.
@@ -93,24 +99,7 @@ class BakedMesh:
 
 
 # ------------------------------------------------------------------------------ geometry core
-def distance_to_z(distance: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """Distance along the pixel-centre ray (H, W) -> z-depth along camera +z (H, W), same units."""
-    v, u = np.mgrid[0:intr.height, 0:intr.width]
-    x = (u + 0.5 - intr.cx) / intr.fx
-    y = (v + 0.5 - intr.cy) / intr.fy
-    return (np.asarray(distance, np.float64) / np.sqrt(x * x + y * y + 1.0)).astype(np.float32)
-
-
-def backproject_distance(distance: np.ndarray, intr: Intrinsics, c2w: np.ndarray,
-                         mask: np.ndarray | None = None) -> np.ndarray:
-    """World points (M, 3) float64 o + t d of the pixels in ``mask`` (default: finite t > 0),
-    row-major, where t = ``distance`` (H, W) along each unit pixel-centre ray."""
-    o, d = pixel_rays(intr.without_distortion(), c2w, undistort=False)
-    t = np.asarray(distance, np.float64)
-    keep = np.isfinite(t) & (t > 0) if mask is None else mask & np.isfinite(t) & (t > 0)
-    return o[keep] + d[keep] * t[keep][:, None]
-
-
+# (the camera geometry itself - ray distance <-> z, back-projection - is io.geometry's)
 def valid_pixels(view: RGBDView, min_accumulation: float, depth_edge: float) -> np.ndarray:
     """(H, W) bool: opaque (accumulation >= min) and not on a depth edge.
 
@@ -155,8 +144,9 @@ def render_rgbd(tm, cameras: Sequence[Camera], scale: float = 0.5, cancel: threa
     return views
 
 
-def _views_points(views: Sequence[RGBDView], min_accumulation: float, depth_edge: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def views_points(views: Sequence[RGBDView], min_accumulation: float, depth_edge: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(points (M, 3) float64, colours (M, 3) uint8) of every view's ``valid_pixels``, back-projected."""
     pts, cols = [], []
     for v in views:
         ok = valid_pixels(v, min_accumulation, depth_edge)
@@ -166,12 +156,7 @@ def _views_points(views: Sequence[RGBDView], min_accumulation: float, depth_edge
             np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8))
 
 
-def default_voxel(points: np.ndarray, fraction: float) -> float:
-    """``fraction`` of the largest side of the 1-99 % percentile box of ``points`` (> 0)."""
-    if len(points) < 2:
-        return 1e-3
-    lo, hi = np.percentile(points, [1, 99], axis=0)
-    return float(max(np.max(hi - lo) * fraction, 1e-6))
+_views_points = views_points  # the old name, still imported by nerf/export.py
 
 
 # ------------------------------------------------------------------------------ point cloud
@@ -183,7 +168,7 @@ def cloud_from_views(views: Sequence[RGBDView], min_accumulation: float = 0.9, v
     from cloudstudio.io.cameras import import_open3d
 
     o3d = import_open3d()
-    pts, cols = _views_points(views, min_accumulation, config.depth_edge)
+    pts, cols = views_points(views, min_accumulation, config.depth_edge)
     if keep is not None and len(pts):
         sel = np.asarray(keep(pts), bool)
         pts, cols = pts[sel], cols[sel]
@@ -199,21 +184,10 @@ def cloud_from_views(views: Sequence[RGBDView], min_accumulation: float = 0.9, v
     normals = None
     if config.normals and len(points) >= 3:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
-        normals = _face_cameras(points, np.asarray(pcd.normals), np.stack([v.c2w[:3, 3] for v in views]))
+        normals = face_cameras(points, np.asarray(pcd.normals), np.stack([v.c2w[:3, 3] for v in views]))
         normals = normals.astype(np.float32)
     colors = np.clip(np.asarray(pcd.colors) * 255 + 0.5, 0, 255).astype(np.uint8)
     return BakedCloud(points.astype(np.float32), colors, normals, voxel)
-
-
-def _face_cameras(points: np.ndarray, normals: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Flip each normal to face the nearest camera centre."""
-    from scipy.spatial import cKDTree
-
-    _, k = cKDTree(centres).query(points)
-    flip = np.einsum("ij,ij->i", normals, centres[k] - points) < 0
-    out = normals.copy()
-    out[flip] *= -1
-    return out
 
 
 def bake_point_cloud(tm, cameras: Sequence[Camera], scale: float = 0.5, min_accumulation: float = 0.9,
@@ -244,8 +218,8 @@ def mesh_from_views(views: Sequence[RGBDView], min_accumulation: float = 0.9, vo
 
     o3d = import_open3d()
     if voxel is None:
-        voxel = default_voxel(_views_points(views[::max(1, len(views) // 10)], min_accumulation,
-                                            config.depth_edge)[0], config.voxel_fraction)
+        voxel = default_voxel(views_points(views[::max(1, len(views) // 10)], min_accumulation,
+                                           config.depth_edge)[0], config.voxel_fraction)
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=voxel, sdf_trunc=config.trunc_voxels * voxel,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)

@@ -20,15 +20,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from cloudstudio.io.geometry import default_voxel
 from cloudstudio.nerf.bake import (
     BakeConfig,
     BakedCloud,
     Camera,
     Progress,
     RGBDView,
-    _views_points,
-    default_voxel,
     render_rgbd,
+    views_points,
 )
 
 
@@ -80,7 +80,7 @@ def quick_cloud_from_views(views: Sequence[RGBDView], min_accumulation: float = 
                            config: BakeConfig = BakeConfig()) -> BakedCloud:
     """A display cloud: back-project, then ``voxel_average`` (no statistical outlier removal, no
     normals): what the editor's live proxy needs, without a GIL-holding Open3D call."""
-    pts, cols = _views_points(views, min_accumulation, config.depth_edge)
+    pts, cols = views_points(views, min_accumulation, config.depth_edge)
     voxel = voxel or default_voxel(pts, config.voxel_fraction)
     points, colors = voxel_average(pts, cols, voxel, min_count)
     return BakedCloud(points, colors, None, voxel)

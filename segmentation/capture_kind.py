@@ -55,10 +55,10 @@ class KindDecision:
 
 def decide(c2w: np.ndarray, points: np.ndarray | None) -> KindDecision:
     """cameras (V,4,4) camera-to-world, +z forward; points (N,3) in the same frame or None."""
-    from cloudstudio.segmentation.object_centric import _converging, focus_point
+    from cloudstudio.segmentation.object_centric import cameras_converge, focus_point
 
     c2w = np.asarray(c2w, np.float64).reshape(-1, 4, 4)
-    if len(c2w) < 3 or not _converging(c2w):
+    if len(c2w) < 3 or not cameras_converge(c2w):
         return KindDecision("room", "fewer than three cameras, or their axes are parallel: not a walk round an object")
     focus = focus_point(c2w)
     centres = c2w[:, :3, 3]

@@ -115,9 +115,9 @@ def _footprint_fill(points: np.ndarray, foot: np.ndarray, comp: np.ndarray, cand
     fused there at the floor's height is the base's own low rim seen through noise."""
     from scipy.spatial import Delaunay, QhullError, cKDTree
 
-    from cloudstudio.segmentation.things import _frame
+    from cloudstudio.segmentation.things import up_frame
 
-    across = _frame(up)[:2].T  # (3,2): the two floor-plane axes
+    across = up_frame(up)[:2].T  # (3,2): the two floor-plane axes
     fxy = points[candidates] @ across
     take = np.zeros(len(candidates), bool)
     for c in np.unique(comp):

@@ -24,6 +24,7 @@ from typing import Iterator, Protocol, Sequence
 import numpy as np
 
 from cloudstudio.io.cameras import Intrinsics
+from cloudstudio.io.geometry import backproject, face_cameras
 
 # Measured here (2 shared cores under load): Open3D's OpenMP workers spin-waiting made one TSDF
 # integration 130x slower (1.8 s vs 0.014 s per 160x120 view). libgomp reads this once, when it
@@ -156,15 +157,6 @@ def despeckle(depth: np.ndarray, rel: float = 0.05, min_agree: int = 2) -> np.nd
     return np.where((d > 0) & (agree >= min_agree), d, 0).astype(np.float32)
 
 
-def backproject(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, stride: int = 1) -> np.ndarray:
-    """World points (M,3) of the pixel centres with depth > 0 on a ``stride`` grid (row-major)."""
-    v, u = np.mgrid[stride // 2:depth.shape[0]:stride, stride // 2:depth.shape[1]:stride]
-    z = depth[v, u].astype(np.float64)
-    hit = z > 0
-    cam = np.stack([(u + 0.5 - intr.cx) / intr.fx * z, (v + 0.5 - intr.cy) / intr.fy * z, z], -1)[hit]
-    return cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
-
-
 def fuse(source: DepthSource, config: FusionConfig = FusionConfig()) -> SurfaceCloud:
     """TSDF-fuse every view of ``source`` -> surface points with colours and normals.
 
@@ -199,8 +191,8 @@ def fuse(source: DepthSource, config: FusionConfig = FusionConfig()) -> SurfaceC
         normals = np.asarray(pcd.normals, float)
     else:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
-        normals = _orient_to_cameras(pts, np.asarray(pcd.normals, float),
-                                     np.stack([v[3][:3, 3] for v in views]))
+        normals = face_cameras(pts, np.asarray(pcd.normals, float),
+                               np.stack([v[3][:3, 3] for v in views]))
     return SurfaceCloud(pts, np.asarray(pcd.colors, float), normals, voxel)
 
 
@@ -212,14 +204,3 @@ def _integrate(o3d, vol, rgb, depth, intr, c2w, depth_max: float) -> None:
         o3d.geometry.Image(np.ascontiguousarray(rgb)), o3d.geometry.Image(d), depth_scale=1.0,
         depth_trunc=depth_max, convert_rgb_to_intensity=False)
     vol.integrate(rgbd, intrinsics_to_open3d(intr.without_distortion()), c2w_to_open3d_extrinsic(c2w))
-
-
-def _orient_to_cameras(points: np.ndarray, normals: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Flip each normal to face the nearest camera centre (cheap and right for inside-out rooms)."""
-    from scipy.spatial import cKDTree
-
-    _, k = cKDTree(centres).query(points)
-    flip = np.einsum("ij,ij->i", normals, centres[k] - points) < 0
-    normals = normals.copy()
-    normals[flip] *= -1
-    return normals

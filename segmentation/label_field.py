@@ -62,7 +62,7 @@ class LabelField:
 
     def segment_map(self, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray) -> np.ndarray:
         """(H,W) int32 segment id per pixel of a view with expected depth ``depth`` (0 = void)."""
-        from cloudstudio.segmentation.fusion import backproject
+        from cloudstudio.io.geometry import backproject
 
         depth = np.asarray(depth, np.float32)
         if depth.shape != (intr.height, intr.width):

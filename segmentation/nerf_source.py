@@ -10,7 +10,7 @@ Conversions (why each is there):
   direction) in capture units; TSDF fusion and the label field want z-depth along camera +z, so
   each pixel is multiplied by the cosine between its ray and the optical axis,
   z = t / sqrt(1 + x_n^2 + y_n^2) with x_n = (u + 0.5 - cx) / fx, y_n = (v + 0.5 - cy) / fy
-  (pixel-centre, corner-origin convention of io.cameras);
+  (pixel-centre, corner-origin convention of io.cameras; io.geometry.distance_to_z);
 - pixels whose accumulated opacity is below ``min_accumulation`` saw (mostly) nothing: their depth
   is the sampler's guess, not a surface, so they become 0 (no hit); pixels beyond ``max_depth``
   (capture units; None = no limit) too, since a briefly trained field puts its floaters far away.
@@ -33,18 +33,8 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from cloudstudio.io.cameras import Intrinsics
+from cloudstudio.io.geometry import distance_to_z
 from cloudstudio.segmentation.fusion import View
-
-
-def ray_to_z_depth(distance: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """(H,W) distance along each pixel-centre ray -> (H,W) z-depth along camera +z (same units)."""
-    h, w = distance.shape
-    if (h, w) != (intr.height, intr.width):
-        raise ValueError(f"depth is {(h, w)}, intrinsics say {(intr.height, intr.width)}")
-    xn = (np.arange(w) + 0.5 - intr.cx) / intr.fx
-    yn = (np.arange(h) + 0.5 - intr.cy) / intr.fy
-    cos = 1.0 / np.sqrt(1.0 + xn[None, :] ** 2 + yn[:, None] ** 2)
-    return (np.asarray(distance, np.float64) * cos).astype(np.float32)
 
 
 def median_depth(z: np.ndarray, bad: np.ndarray, px: int) -> np.ndarray:
@@ -111,7 +101,7 @@ class NerfDepthSource:
         out = render_view(self.model, intr, c2w, cancel=self.cancel)
         if out is None:
             raise InterruptedError("rendering was cancelled")
-        z = ray_to_z_depth(out.depth, intr)
+        z = distance_to_z(out.depth, intr)
         bad = ~np.isfinite(z) | (out.accumulation < self.min_accumulation) | (z <= 0)
         if self.max_depth is not None:
             bad |= z > self.max_depth

@@ -41,8 +41,8 @@ import numpy as np
 from cloudstudio.segmentation.fusion import DepthSource, FusionConfig, SurfaceCloud, fuse
 from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import PanopticScene, Segment, colour_for
-from cloudstudio.segmentation.stuff import CEILING, FLOOR, WALL, StuffConfig, _ransac_planes
-from cloudstudio.segmentation.things import OBJECT, _components, _frame
+from cloudstudio.segmentation.stuff import CEILING, FLOOR, WALL, StuffConfig, ransac_planes
+from cloudstudio.segmentation.things import OBJECT, cell_components, up_frame
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,7 @@ def capture_frame(c2w: np.ndarray, depth_hint: float | None = None) -> tuple[np.
     camera along the mean axis."""
     c2w = np.asarray(c2w, float).reshape(-1, 4, 4)
     axes = c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=1, keepdims=True)
-    if _converging(c2w):
+    if cameras_converge(c2w):
         focus = focus_point(c2w)
     else:
         mean_axis = axes.mean(0) / np.linalg.norm(axes.mean(0))
@@ -98,7 +98,7 @@ def capture_frame(c2w: np.ndarray, depth_hint: float | None = None) -> tuple[np.
     return focus, radius if radius > 1e-9 else float(depth_hint or 1.0)
 
 
-def _converging(c2w: np.ndarray) -> bool:
+def cameras_converge(c2w: np.ndarray) -> bool:
     """Whether the optical axes of cameras (V,4,4) are at least a few degrees apart."""
     axes = c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=1, keepdims=True)
     return len(axes) > 1 and float(np.linalg.svd(axes - axes.mean(0), compute_uv=False)[0]) > 0.05
@@ -119,7 +119,7 @@ def segment_object_centric(source: DepthSource, c2w: np.ndarray,
     ``c2w`` (V,4,4): the cameras of the capture (for the focus point and up)."""
     t0 = time.perf_counter()
     focus, radius = capture_frame(c2w)
-    if not _converging(c2w):
+    if not cameras_converge(c2w):
         focus, radius = capture_frame(c2w, _median_depth(source))
     voxel = radius * config.voxel_radii
     views = list(source.views())
@@ -156,7 +156,7 @@ def consistent_views(views: list, rel: float = 0.03, min_agree: int = 2) -> list
     while a real surface is where every view sees it; fusing only what others confirm is the
     geometric consistency check of multi-view stereo. A view occluded there neither confirms nor
     refutes. Cost: V*(V-1) reprojections of H*W points."""
-    from cloudstudio.segmentation.fusion import backproject
+    from cloudstudio.io.geometry import backproject
 
     out = []
     for i, (rgb, depth, intr, c2w) in enumerate(views):
@@ -194,7 +194,7 @@ def segment_cloud(cloud: SurfaceCloud, c2w: np.ndarray,
     """Label a fused surface ``cloud`` of an object-centred capture with cameras ``c2w`` (V,4,4)
     (see the module docstring); the label field's voxel is ``cloud.voxel``."""
     c2w = np.asarray(c2w, float).reshape(-1, 4, 4)
-    focus, radius = capture_frame(c2w, None if _converging(c2w) else cloud.voxel / config.voxel_radii)
+    focus, radius = capture_frame(c2w, None if cameras_converge(c2w) else cloud.voxel / config.voxel_radii)
     seg = np.zeros(len(cloud), np.int32)
     segments: list[Segment] = []
     up, height = up_hint(c2w, focus), None
@@ -246,7 +246,7 @@ def _planes(cloud: SurfaceCloud, idx: np.ndarray, radius: float, min_area: float
         return []
     cfg = StuffConfig(inlier_voxels=config.plane_tol_radii * radius / cloud.voxel, min_plane_m2=min_area,
                       max_planes=max_planes)
-    return [(n, d, idx[inl]) for n, d, inl in _ransac_planes(_sub_cloud(cloud, idx), cfg)]
+    return [(n, d, idx[inl]) for n, d, inl in ransac_planes(_sub_cloud(cloud, idx), cfg)]
 
 
 def find_support(cloud: SurfaceCloud, centres: np.ndarray, focus: np.ndarray, radius: float, up: np.ndarray,
@@ -299,9 +299,9 @@ def _things(points: np.ndarray, mask: np.ndarray, height: np.ndarray | None, foc
     idx = np.flatnonzero(mask)
     if len(idx) == 0:
         return
-    comp = _components(np.floor(points[idx] / (config.link_voxels * voxel)).astype(np.int64))
+    comp = cell_components(np.floor(points[idx] / (config.link_voxels * voxel)).astype(np.int64))
     groups = [idx[comp == k] for k in range(comp.max() + 1)]
-    frame = _frame(up)
+    frame = up_frame(up)
     local = (points - focus) @ frame.T  # x, y across the support, z along up; focus at 0
     main_k = main_component(groups, local, config.core_radii * radius)
     parts = [k for k in range(len(groups)) if k == main_k or

@@ -27,7 +27,7 @@ from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import CLASS_NAMES, PanopticScene, Segment, colour_for
 from cloudstudio.segmentation.split2d import Split2DConfig, split_by_2d_boundaries
 from cloudstudio.segmentation.stuff import FLOOR, StuffConfig, classify_stuff
-from cloudstudio.segmentation.things import Thing, ThingsConfig, _frame, classify, reattach_legs, segment_things
+from cloudstudio.segmentation.things import Thing, ThingsConfig, classify, reattach_legs, segment_things, up_frame
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,7 @@ def _split_things(things: list[Thing], cloud, rest: np.ndarray, up: np.ndarray, 
                                    views, cloud.voxel, config.split, proposer)
     if len(parts) == len(things):
         return things
-    R = _frame(np.asarray(up, float))
+    R = up_frame(np.asarray(up, float))
     local = cloud.points[rest] @ R.T
     local[:, 2] -= floor_h
     facing_up = cloud.normals[rest] @ R[2] > config.things.up_normal

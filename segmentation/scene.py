@@ -19,7 +19,7 @@ Editor hooks (what the editor's panels call; none needs a GUI):
   depth pick -> 3D point -> nearest label); ``mask(id, ...)``, ``panoptic_mask(...)`` and
   ``colour_map(...)`` (H,W,3 uint8, hidden segments and void black) give any view's masks.
   ``depth`` is z-depth; pass ``ray_distance=True`` with nerf.render_api.render_view's depth
-  (distance along the ray) and it is converted (segmentation.nerf_source.ray_to_z_depth);
+  (distance along the ray) and it is converted (io.geometry.distance_to_z);
 - ``rename``, ``hide``, ``merge``, ``split``, ``bbox``, ``points``: the edits and the geometry an
   export or a gizmo needs.
 """
@@ -56,9 +56,9 @@ class Segment:
 def _z_depth(depth: np.ndarray, intr: Intrinsics, ray_distance: bool) -> np.ndarray:
     if not ray_distance:
         return depth
-    from cloudstudio.segmentation.nerf_source import ray_to_z_depth
+    from cloudstudio.io.geometry import distance_to_z
 
-    return ray_to_z_depth(depth, intr)
+    return distance_to_z(depth, intr)
 
 
 def colour_for(seg_id: int) -> tuple[int, int, int]:
@@ -170,7 +170,7 @@ class PanopticScene:
     def split(self, seg_id: int, plane: tuple[np.ndarray, float] | None = None) -> list[int]:
         """Split a segment by a plane (n (3,), d: the side n.x + d > 0 gets a new id) or, without
         a plane, into its 26-connected components at the field's voxel size. -> the ids after."""
-        from cloudstudio.segmentation.things import _components
+        from cloudstudio.segmentation.things import cell_components
 
         s = self.segment(seg_id)
         idx = np.flatnonzero(self.field.segment == seg_id)
@@ -178,7 +178,7 @@ class PanopticScene:
             n, d = np.asarray(plane[0], float), float(plane[1])
             parts = [idx[self.field.points[idx] @ n + d <= 0], idx[self.field.points[idx] @ n + d > 0]]
         else:
-            comp = _components(np.floor(self.field.points[idx] / self.field.voxel).astype(np.int64))
+            comp = cell_components(np.floor(self.field.points[idx] / self.field.voxel).astype(np.int64))
             parts = [idx[comp == k] for k in range(comp.max() + 1)] if len(idx) else []
             parts = sorted(parts, key=len, reverse=True)  # the largest part keeps the id
         parts = [p for p in parts if len(p)]

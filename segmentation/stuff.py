@@ -75,7 +75,7 @@ class StuffResult:
     outside: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
-def _ransac_planes(cloud: SurfaceCloud, cfg: StuffConfig) -> list[tuple[np.ndarray, float, np.ndarray]]:
+def ransac_planes(cloud: SurfaceCloud, cfg: StuffConfig) -> list[tuple[np.ndarray, float, np.ndarray]]:
     """Greedy RANSAC: -> [(unit normal (3,), d, inlier indices)] largest first."""
     from cloudstudio.io.cameras import import_open3d
 
@@ -118,7 +118,7 @@ def classify_stuff(cloud: SurfaceCloud, c2w: np.ndarray, cfg: StuffConfig = Stuf
     c2w = np.asarray(c2w, float).reshape(-1, 4, 4)
     n_pts = len(cloud)
     res = StuffResult(np.zeros(3), [], np.zeros(n_pts, np.uint8), np.full(n_pts, -1), np.zeros(n_pts, bool))
-    raw = _ransac_planes(cloud, cfg) if n_pts else []
+    raw = ransac_planes(cloud, cfg) if n_pts else []
     up = estimate_gravity(cloud, c2w, raw)
     res.up = up
     if not raw:

@@ -67,7 +67,7 @@ class Thing:
     top: float
 
 
-def _frame(up: np.ndarray) -> np.ndarray:
+def up_frame(up: np.ndarray) -> np.ndarray:
     """(3,3) rows = (e1, e2, up): a right-handed frame with up as third axis."""
     a = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
     e1 = np.cross(up, a)
@@ -75,7 +75,7 @@ def _frame(up: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(up, e1), up])
 
 
-def _components(cells: np.ndarray) -> np.ndarray:
+def cell_components(cells: np.ndarray) -> np.ndarray:
     """26-connected component label (>= 0) of each integer cell (N,3)."""
     from scipy import ndimage
 
@@ -94,11 +94,11 @@ def segment_things(points: np.ndarray, normals: np.ndarray, up: np.ndarray, floo
     """Instances among ``points`` (N,3) world with ``normals`` (N,3); see the module docstring."""
     if len(points) == 0:
         return []
-    R = _frame(np.asarray(up, float))
+    R = up_frame(np.asarray(up, float))
     local = points @ R.T
     local[:, 2] -= floor_h
     cells = np.floor(local / voxel).astype(np.int64)
-    comp = _components(cells)
+    comp = cell_components(cells)
     # crumbs (floaters of a briefly trained field, TSDF specks) go first: _merge_legs compares
     # every pair of components, and thousands of specks would make that minutes instead of ms
     order = np.argsort(comp, kind="stable")
@@ -194,7 +194,7 @@ def _split_on_supports(g: np.ndarray, local: np.ndarray, facing_up: np.ndarray, 
         above = rest[local[rest, 2] > zs + voxel]
         if len(above) == 0:
             continue
-        comp = _components(np.floor(local[above] / voxel).astype(np.int64))
+        comp = cell_components(np.floor(local[above] / voxel).astype(np.int64))
         taken = []
         for k in range(comp.max() + 1):
             c = above[comp == k]

@@ -209,10 +209,10 @@ class ObjectsPanel:
         one = Intrinsics(1, 1, intr.fx, intr.fy, intr.cx - col, intr.cy - row)
 
         def render(cancel):
-            from cloudstudio.editor.ui.view_camera import ray_distance_to_z
+            from cloudstudio.io.geometry import distance_to_z
             from cloudstudio.nerf.render_api import render_view
             out = render_view(tm, one, c2w)
-            return ray_distance_to_z(out.depth, one) * (out.accumulation > 0.5)
+            return distance_to_z(out.depth, one) * (out.accumulation > 0.5)
         view.worker.submit(render, lambda z: self._picked(self.scene.pick(z, one, c2w, 0.5, 0.5)),
                            lambda exc: self.app.report_exception(exc))
 

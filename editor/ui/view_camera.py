@@ -65,17 +65,6 @@ def fov_y_deg(intr: Intrinsics) -> float:
     return float(np.degrees(2.0 * np.arctan(intr.height / 2.0 / intr.fy)))
 
 
-def ray_distance_to_z(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """Distance along each pixel's ray (render_api depth) -> z-depth (what PanopticScene.pick takes).
-
-    z = distance / |(x, y, 1)| with x = (u + 0.5 - cx) / fx, y = (v + 0.5 - cy) / fy."""
-    h, w = depth.shape
-    u = (np.arange(w) + 0.5 - intr.cx) / intr.fx
-    v = (np.arange(h) + 0.5 - intr.cy) / intr.fy
-    norm = np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1.0)
-    return (depth / norm).astype(np.float32)
-
-
 def scaled_for_divisor(intr: Intrinsics, divisor: int, max_side: int | None = None) -> Intrinsics:
     """The render camera of one progressive rung: (viewport capped at max_side pixels on its
     longest side) / divisor. The cap exists because a CPU renders nerfacto at a few thousand rays

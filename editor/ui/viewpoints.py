@@ -9,13 +9,13 @@ file means "no saved views"; a damaged one is an InputError naming the file and 
 
 Poses: c2w (4,4) float64, io.cameras convention (OpenCV axes, capture units).
 
-Interpolation (``interpolate_poses``): K key poses -> (K-1) * frames_per_segment + 1 poses that
-pass exactly through every key. Rotations: slerp between consecutive keys (scipy's Slerp over
-the key times, so each segment is the shortest great-circle arc and every output rotation is
-orthonormal). Centres: uniform Catmull-Rom (C1-smooth through the keys; phantom end keys
-extrapolated linearly) or linear. Evenly spaced collinear keys (two keys in particular) give
-the straight line at constant speed either way, so the midpoint of two poses is their mean
-centre with the half-angle rotation.
+Interpolation (``interpolate_poses``, computed by io.geometry): K key poses ->
+(K-1) * frames_per_segment + 1 poses that pass exactly through every key. Rotations: slerp
+between consecutive keys (scipy's Slerp over the key times, so each segment is the shortest
+great-circle arc and every output rotation is orthonormal). Centres: uniform Catmull-Rom
+(C1-smooth through the keys; phantom end keys extrapolated linearly) or linear. Evenly spaced
+collinear keys (two keys in particular) give the straight line at constant speed either way, so
+the midpoint of two poses is their mean centre with the half-angle rotation.
 
 GUI-free: pure numpy/scipy and file I/O. Thread affinity: any thread (no shared state).
 """
@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 from cloudstudio.io.atomic import atomic_write_json
 from cloudstudio.io.errors import InputError
+from cloudstudio.io.geometry import CENTRE_MODES  # noqa: F401 (the centre modes of interpolate_poses)
 
 FILE_NAME = "viewpoints.json"
 FORMAT, VERSION = "cloudstudio-viewpoints", 1
-CENTRE_MODES = ("catmull-rom", "linear")
 ORTHO_TOL = 1e-4  # |R^T R - I| above this: not a rotation (float32 round trips stay far below)
 
 
@@ -122,43 +122,12 @@ def add_viewpoint(project: Path | str, c2w: np.ndarray, fov_y_deg: float = 60.0,
     return views
 
 
-def _catmull_rom(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, p3: np.ndarray,
-                 t: np.ndarray) -> np.ndarray:
-    """Uniform Catmull-Rom between p1 (t=0) and p2 (t=1); t (n,) -> (n, 3)."""
-    t = t[:, None]
-    return 0.5 * (2 * p1 + (p2 - p0) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t ** 2
-                  + (3 * p1 - p0 - 3 * p2 + p3) * t ** 3)
-
-
 def interpolate_poses(c2ws: np.ndarray, frames_per_segment: int,
                       centres: str = "catmull-rom") -> np.ndarray:
-    """(K,4,4) key poses -> ((K-1)*frames_per_segment + 1, 4, 4); see the module docstring."""
-    from scipy.spatial.transform import Rotation, Slerp
+    """(K,4,4) key poses -> ((K-1)*frames_per_segment + 1, 4, 4); see the module docstring and
+    io.geometry.interpolate_poses (which this checks the keys for, then calls)."""
+    from cloudstudio.io.geometry import interpolate_poses as interpolate
+
     keys = np.stack([check_pose(c, f"key pose {i + 1}") for i, c in enumerate(c2ws)]) \
         if len(c2ws) else np.zeros((0, 4, 4))
-    if len(keys) == 0:
-        raise ValueError("interpolate_poses needs at least one key pose")
-    if centres not in CENTRE_MODES:
-        raise ValueError(f"centres must be one of {CENTRE_MODES}, got {centres!r}")
-    n = max(1, int(frames_per_segment))
-    if len(keys) == 1:
-        return keys.copy()
-    k = len(keys)
-    times = np.arange((k - 1) * n + 1) / n  # key i sits at time i exactly
-    rots = Slerp(np.arange(k, dtype=np.float64), Rotation.from_matrix(keys[:, :3, :3]))(times)
-    pts = keys[:, :3, 3]
-    # phantom end keys extrapolated linearly (p_-1 = 2 p_0 - p_1): the end tangent is the first
-    # segment's direction, so evenly spaced collinear keys give exactly the straight line
-    padded = np.concatenate([2 * pts[:1] - pts[1:2], pts, 2 * pts[-1:] - pts[-2:-1]])
-    seg = np.minimum(np.floor(times).astype(int), k - 2)
-    t = times - seg
-    if centres == "linear":
-        centre = (1 - t)[:, None] * pts[seg] + t[:, None] * pts[seg + 1]
-    else:
-        centre = _catmull_rom(padded[seg], padded[seg + 1], padded[seg + 2], padded[seg + 3], t)
-    out = np.tile(np.eye(4), (len(times), 1, 1))
-    out[:, :3, :3] = rots.as_matrix()
-    out[:, :3, 3] = centre
-    out[::n, :3, 3] = pts  # the keys themselves, bit for bit
-    out[::n, :3, :3] = keys[:, :3, :3]
-    return out
+    return interpolate(keys, frames_per_segment, centres)

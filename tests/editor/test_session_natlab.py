@@ -24,7 +24,7 @@ import pytest
 pytest.importorskip("aiortc")
 pytest.importorskip("wormhole_mailbox_server")
 
-from cloudstudio.editor.session import natlab
+from cloudstudio.bench import natlab
 
 WHY_NOT = natlab.unavailable()
 pytestmark = pytest.mark.skipif(WHY_NOT is not None, reason=WHY_NOT or "")

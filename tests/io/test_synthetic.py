@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from cloudstudio.io.cameras import project
-from cloudstudio.io.synthetic import (Add, Move, Remove, apply_edit, backproject, camera_path,
+from cloudstudio.io.geometry import backproject
+from cloudstudio.io.synthetic import (Add, Move, Remove, apply_edit, camera_path,
                                       default_intrinsics, named_scene, render_edited, render_views,
                                       room_from_gt, write_scene)
 from cloudstudio.io.synthetic_layouts import make_room, make_room_spec
@@ -94,7 +95,7 @@ def test_backprojected_pixels_land_on_their_surfaces(room):
     v = render_views(room, c2w, intr)
     s = room.spec
     for k in range(len(c2w)):
-        pts = backproject(v.depth[k], c2w[k], intr).reshape(60, 80, 3)
+        pts = backproject(v.depth[k], intr, c2w[k]).reshape(60, 80, 3)
         sem = v.semantic[k]
         assert (sem == 1).sum() > 100
         # floor z = 0; 2e-4 m allows 24-bit depth quantisation (~z^2 * 1.2e-6 m) at 5.5 m and
@@ -239,7 +240,7 @@ def test_move_shifts_the_mask_by_the_projected_motion(room):
     shift = centroid(m1) - centroid(m0)
     assert np.linalg.norm(uv[1] - uv[0]) > 3.0
     np.testing.assert_allclose(shift, uv[1] - uv[0], atol=1.5)
-    pts = backproject(after.depth[0], c2w, intr).reshape(120, 160, 3)[m1]
+    pts = backproject(after.depth[0], intr, c2w).reshape(120, 160, 3)[m1]
     assert (pts > lo + T[:3, 3] - 5e-3).all() and (pts < hi + T[:3, 3] + 5e-3).all()
 
 

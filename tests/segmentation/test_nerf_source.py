@@ -10,19 +10,7 @@ import pytest
 
 from cloudstudio.io.cameras import Intrinsics
 from cloudstudio.io.dataset import SceneData
-from cloudstudio.segmentation.nerf_source import NerfDepthSource, ray_to_z_depth
-
-
-def test_ray_distance_to_z_depth_known_answer() -> None:
-    # fx = fy = 2, cx = 2, cy = 0.5: pixel (col 3, row 0) has x_n = (3.5 - 2) / 2 = 0.75, y_n = 0,
-    # cos = 1 / sqrt(1 + 0.75^2) = 0.8, so a distance of 5 along its ray is 4 along +z
-    intr = Intrinsics(4, 1, 2.0, 2.0, 2.0, 0.5)
-    z = ray_to_z_depth(np.full((1, 4), 5.0, np.float32), intr)
-    assert z[0, 3] == pytest.approx(4.0, rel=1e-6)
-    # col 1: x_n = -0.25, cos = 1 / sqrt(1.0625)
-    assert z[0, 1] == pytest.approx(5.0 / np.sqrt(1.0625), rel=1e-6)
-    with pytest.raises(ValueError):
-        ray_to_z_depth(np.zeros((2, 4)), intr)
+from cloudstudio.segmentation.nerf_source import NerfDepthSource
 
 
 class _Rendered:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from cloudstudio.editor.ui import view_camera as vc
-from cloudstudio.io.cameras import Intrinsics, project
+from cloudstudio.io.cameras import Intrinsics
 
 
 def gl_look_at(eye, center, up) -> np.ndarray:
@@ -56,17 +56,6 @@ def test_intrinsics_from_projection_and_fov() -> None:
     assert vc.fov_y_deg(intr) == pytest.approx(60.0)
     same = vc.intrinsics_from_fov(640, 480, 60.0)
     assert same.fy == pytest.approx(intr.fy)
-
-
-def test_ray_distance_to_z() -> None:
-    intr = Intrinsics(4, 2, 2.0, 2.0, 2.0, 1.0)
-    # pixel (0, 0): x = (0.5 - 2)/2 = -0.75, y = (0.5 - 1)/2 = -0.25: |(x, y, 1)| = sqrt(1.625)
-    z = vc.ray_distance_to_z(np.full((2, 4), 3.0, np.float32), intr)
-    assert z[0, 0] == pytest.approx(3.0 / np.sqrt(1.625), rel=1e-6)
-    # and the z-depth back-projects to a point whose projection depth is z (cross-check)
-    x, y = -0.75 * z[0, 0], -0.25 * z[0, 0]
-    _, d = project(np.array([[x, y, z[0, 0]]]), np.eye(4), intr)
-    assert d[0] == pytest.approx(z[0, 0])
 
 
 def test_rung_sizes_follow_the_cap() -> None:

@@ -19,7 +19,7 @@ have no default route: a LAN address of one home is unreachable from another, as
 internet. IPv6 is disabled in every namespace so no link-local path exists. No link delay is
 added (figures measure the stack plus NAT/relay hops on this machine's cores).
 
-Processes inside the namespaces (``ip netns exec NS python -m cloudstudio.editor.session.natlab
+Processes inside the namespaces (``ip netns exec NS python -m cloudstudio.bench.natlab
 ROLE``): ``mailbox`` (in wan), ``host`` and ``viewer`` (in a lan namespace) run the real
 HostSession / ViewerSession (the role functions below) and talk to the driver with one JSON line per
 event on stdout and commands on stdin. Latency is measured across processes with
@@ -245,7 +245,7 @@ class Role:
     def __init__(self, lab: NatLab, ns_role: str, args: list[str], name: str) -> None:
         self.name = name
         self.log_path = lab.work / f"{name}.log"
-        argv = [sys.executable, "-m", "cloudstudio.editor.session.natlab", *args]
+        argv = [sys.executable, "-m", "cloudstudio.bench.natlab", *args]
         self.proc = _spawn(lab, ns_role, argv, f"{name}.log")
         self.events: queue.Queue = queue.Queue()
         reader = threading.Thread(target=self._read, daemon=True, name=f"natlab-{name}")
@@ -344,7 +344,7 @@ async def _commands():
 async def _mailbox_role(a) -> int:
     import asyncio
 
-    from .signalling import in_reactor, reactor
+    from cloudstudio.editor.session.signalling import in_reactor, reactor
 
     def listen():
         from wormhole_mailbox_server.database import create_channel_db
@@ -361,8 +361,8 @@ async def _mailbox_role(a) -> int:
 
 
 def _transport(a):
-    from .cli_commands import _ice_servers
-    from .transport import TransportConfig
+    from cloudstudio.editor.session.cli_commands import _ice_servers
+    from cloudstudio.editor.session.transport import TransportConfig
     return TransportConfig(ice_servers=_ice_servers(a.ice), host_addresses=(a.address,),
                            open_timeout_s=10.0, relay_grace_s=a.relay_grace)
 
@@ -372,10 +372,10 @@ async def _host_role(a) -> int:
     import asyncio
     import tempfile
 
-    from .codec import Pose
-    from .machines import BytesScene
-    from .package import pack_scene
-    from .runtime import HostSession, Invited, InviteFailed
+    from cloudstudio.editor.session.codec import Pose
+    from cloudstudio.editor.session.machines import BytesScene
+    from cloudstudio.editor.session.package import pack_scene
+    from cloudstudio.editor.session.runtime import HostSession, Invited, InviteFailed
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "model").mkdir()
         (Path(tmp) / "project.json").write_text('{"schema": 1}')
@@ -435,10 +435,10 @@ async def _viewer_role(a) -> int:
     `leave`. Ends by itself when the host ends the session."""
     import asyncio
 
-    from .machines import LeaderChanged, SceneProgress, SceneReady, ShowPose
-    from .runtime import SceneCache, ViewerSession
-    from .signalling import WrongCodeError
-    from .viewer_machine import TERMINAL
+    from cloudstudio.editor.session.machines import LeaderChanged, SceneProgress, SceneReady, ShowPose
+    from cloudstudio.editor.session.runtime import SceneCache, ViewerSession
+    from cloudstudio.editor.session.signalling import WrongCodeError
+    from cloudstudio.editor.session.viewer_machine import TERMINAL
     shown: list[tuple[int, int, float]] = []
     info: dict = {"leaders": [], "scene": {}}
 
