@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Install nerfstudio 1.1.5 into its OWN virtual environment, for `cloudstudio bench nerf --vs nerfstudio`.
 #
-# nerfstudio is never a dependency of cloudstudio: it lives in its own venv, by default /work/nsenv
-# (override with $CLOUDSTUDIO_NS_ENV or the first argument). The bench finds it the same way.
+# nerfstudio is never a dependency of cloudstudio: it lives in its own venv, by default `nsenv`
+# beside the checkout (override with $CLOUDSTUDIO_NS_ENV or the first argument). The bench finds it
+# the same way (bench/nerfstudio.py DEFAULT_ENV).
 #
 # - torch is pinned to 2.13.0 in the SAME pip command as nerfstudio (and in a constraints file),
 #   so the resolver cannot pull a different (multi-GB CUDA) build; on this machine 2.13.0+cpu lies
@@ -18,7 +19,7 @@
 # Usage: bash bench/install_nerfstudio.sh [VENV]     (idempotent: re-running only checks)
 set -euo pipefail
 
-ENV_DIR="${1:-${CLOUDSTUDIO_NS_ENV:-/work/nsenv}}"
+ENV_DIR="${1:-${CLOUDSTUDIO_NS_ENV:-$(cd "$(dirname "$0")/../.." && pwd)/nsenv}}"
 PY="${PYTHON:-python3.11}"
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 

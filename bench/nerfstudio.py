@@ -41,7 +41,9 @@ import sys
 import time
 from pathlib import Path
 
-DEFAULT_ENV = "/work/nsenv"
+# nerfstudio's own venv: $CLOUDSTUDIO_NS_ENV, else the folder `nsenv` beside the checkout (where
+# bench/install_nerfstudio.sh puts it by default)
+DEFAULT_ENV = Path(__file__).resolve().parents[2] / "nsenv"
 NS_CURVE_POINTS = 10  # each point costs a 4096-ray render at nerfstudio's speed (not counted as training)
 NS_FLAGS = ("--machine.device-type", "cpu", "--pipeline.model.implementation", "torch",
             "--vis", "tensorboard", "--steps-per-eval-batch", "1000000000",

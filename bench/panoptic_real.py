@@ -1,10 +1,11 @@
 """`cloudstudio bench panoptic-real`: the main object of a real capture, apart from its support.
 
-Captures (../shared/data, see its README): cup (COLMAP sparse/0), beer (COLMAP sparse/0),
-figurine (transforms_*.json). Each is imported into ``--work``/<name> (io.importer, once), trained
-on the CPU (cpu-fast, ``--minutes``, images resized by ``--image-scale``; an existing model is
-resumed up to that budget), then segmented from rendered depth with the object-centred method
-(segmentation.object_centric: sizes relative to the capture, whose scale is unknown).
+Captures (bench.data.data_dir(): $CLOUDSTUDIO_DATA or ../shared/data; see its README): cup
+(COLMAP sparse/0), beer (COLMAP sparse/0), figurine (transforms_*.json). Each is imported into
+``--work``/<name> (io.importer, once), trained on the CPU (cpu-fast, ``--minutes``, images
+resized by ``--image-scale``; an existing model is resumed up to that budget), then segmented
+from rendered depth with the object-centred method (segmentation.object_centric: sizes relative
+to the capture, whose scale is unknown).
 
 Rendered views (rgb, ray depth, accumulation of ``n_views`` training cameras at about
 RENDER_PIXELS pixels) are cached in ``--work``/<name>/renders-<step>-<n>v-<W>x<H>.npz, keyed by
@@ -38,13 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cloudstudio.bench.data import data_dir
+
 CAPTURES = {"cup": "cup/sparse/0", "beer": "beer/sparse/0", "figurine": "figurine"}
 RENDER_PIXELS = 160 * 120  # rendered views are resized to about this many pixels (speed)
 N_VIEWS = 16               # training cameras rendered and fused
-
-
-def data_root() -> Path:
-    return Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def prepare(name: str, work: Path) -> Path:
@@ -53,7 +52,7 @@ def prepare(name: str, work: Path) -> Path:
 
     project = work / name
     if not (project / "sfm" / "scene.json").is_file():
-        import_dataset(data_root() / CAPTURES[name], project, overwrite=True)
+        import_dataset(data_dir() / CAPTURES[name], project, overwrite=True)
     return project
 
 
@@ -135,11 +134,12 @@ class CachedViews:
 
     def view(self, i: int):
         """(rgb (H,W,3) uint8, z-depth (H,W) float32, Intrinsics, c2w (4,4)) of camera ``i``."""
-        from cloudstudio.segmentation.nerf_source import median_depth, ray_to_z_depth
+        from cloudstudio.io.geometry import distance_to_z
+        from cloudstudio.segmentation.nerf_source import median_depth
 
         k = self.indices.index(i)
         intr = self.data["intrinsics"][k]
-        z = ray_to_z_depth(self.data["distance"][k], intr)
+        z = distance_to_z(self.data["distance"][k], intr)
         bad = ~np.isfinite(z) | (z <= 0) | (self.data["accumulation"][k] < self.min_accumulation)
         z[bad] = 0.0
         z = median_depth(z, bad, self.median_px)
@@ -266,9 +266,9 @@ def view_figures(scene, view, seg: np.ndarray, projected: np.ndarray, main_id: i
 def main_box(scene, main_id: int, radius: float) -> dict:
     """The main object's box in the support's frame (up = support normal): sizes (across,
     across, height) in capture units and in capture radii, and its point count."""
-    from cloudstudio.segmentation.things import _frame
+    from cloudstudio.segmentation.things import up_frame
 
-    local = scene.points(main_id) @ _frame(scene.up).T
+    local = scene.points(main_id) @ up_frame(scene.up).T
     size = local.max(0) - local.min(0)
     # across the support: the extent along the two horizontal axes is frame-dependent, so give
     # the smallest box over rotations about up, sampled every 5 degrees

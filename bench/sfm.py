@@ -32,16 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cloudstudio.bench.data import data_dir
+
 STRECHA = ("fountain-P11", "Herz-Jesus-P8")
 SCENES = ("synthetic",) + STRECHA + ("beer", "room_video")
-
-
-def default_data_dir() -> Path:
-    here = Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "shared" / "data", Path.cwd().parent / "shared" / "data"):
-        if cand.is_dir():
-            return cand
-    return here.parent / "shared" / "data"
+default_data_dir = data_dir  # the old name (bench/nerf.py imports it)
 
 
 def pose_errors(est_c2w: np.ndarray, ref_c2w: np.ndarray) -> tuple[float, float]:
@@ -127,8 +122,8 @@ def reference_segments(centres: np.ndarray, factor: float = 5.0) -> list[np.ndar
 
 
 def _reference_beer(root: Path, scene, frames) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    from scipy.spatial.transform import Rotation, Slerp
     from cloudstudio.io.dataset import load_colmap_model
+    from cloudstudio.io.geometry import poses_at
     ref = load_colmap_model(root / "sparse" / "0", root / "images")
     index = _beer_frame_indices(root / "Beer.mp4", ref.image_paths)
     order = np.argsort([index[p.name] for p in ref.image_paths])
@@ -139,16 +134,14 @@ def _reference_beer(root: Path, scene, frames) -> tuple[np.ndarray, np.ndarray, 
         if len(seg) < 2:
             continue
         ts, cs = t_ref[seg], c_ref[seg]
-        slerp = Slerp(ts, Rotation.from_matrix(cs[:, :3, :3]))
-        for k, p in enumerate(scene.image_paths):
-            t = float(frames[p.name])
-            if ts[0] <= t <= ts[-1]:
-                m = np.eye(4)
-                m[:3, :3] = slerp([t]).as_matrix()[0]
-                m[:3, 3] = [np.interp(t, ts, cs[:, a, 3]) for a in range(3)]
-                est.append(scene.c2w[k])
-                out.append(m)
-                seg_of.append(seg_id)
+        inside = [(k, float(frames[p.name])) for k, p in enumerate(scene.image_paths)
+                  if ts[0] <= float(frames[p.name]) <= ts[-1]]
+        if not inside:
+            continue
+        for (k, _), m in zip(inside, poses_at(ts, cs, [t for _, t in inside])):
+            est.append(scene.c2w[k])
+            out.append(m)
+            seg_of.append(seg_id)
     seg_of = np.array(seg_of)
     return np.array(est), np.array(out), [np.nonzero(seg_of == s)[0] for s in np.unique(seg_of)]
 

@@ -1,8 +1,10 @@
-"""Architecture rules of DESIGN.md section 1, checked on the source (ast), not by convention.
+"""Architecture rules of docs/architecture.md, checked on the source (ast), not by convention.
 
 io <- nerf <- segmentation <- editor: a package may import only those to its left; nothing but
-editor (and the CLI / bench, which sit on top) imports editor; only editor/ui imports Open3D's GUI;
-`cloudstudio --help` must not import heavy libraries.
+editor (and the CLI / bench, which sit on top) imports editor; the product (io, nerf,
+segmentation, editor, cli.py) imports neither bench nor tests, so the installed package does not
+need its benchmarks or test gear; only editor/ui imports Open3D's GUI; `cloudstudio --help` must
+not import heavy libraries. Relative imports (``from .codec import Pose``) are resolved first.
 """
 
 from __future__ import annotations
@@ -18,15 +20,32 @@ ALLOWED = {"io": {"io"}, "nerf": {"io", "nerf"}, "segmentation": {"io", "nerf", 
 GUI_MODULES = ("open3d.visualization.gui", "open3d.visualization.rendering")
 
 
-def _imports(path: Path) -> list[tuple[str, int]]:
+def _package_of(path: Path, root: Path) -> list[str]:
+    """The dotted package a source file belongs to: ROOT/editor/session/x.py -> cloudstudio.editor.session."""
+    try:
+        rel = path.resolve().relative_to(root)
+    except ValueError:  # a file outside the checkout (the checker's own test): top level
+        return ["cloudstudio"]
+    return ["cloudstudio", *rel.parts[:-1]]
+
+
+def _imports(path: Path, root: Path = ROOT) -> list[tuple[str, int]]:
+    """(absolute module name, line) of every import in ``path``; for ``from M import a`` both M
+    and M.a (a may be a module). Relative imports resolve against the file's package."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out += [(alias.name, node.lineno) for alias in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.append((node.module, node.lineno))
-            out += [(f"{node.module}.{alias.name}", node.lineno) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                package = _package_of(path, root)
+                base = package[:len(package) - (node.level - 1)] if node.level > 1 else package
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module
+            out.append((module, node.lineno))
+            out += [(f"{module}.{alias.name}", node.lineno) for alias in node.names]
     return out
 
 
@@ -44,6 +63,38 @@ def test_dependency_direction() -> None:
                         and parts[1] not in allowed:
                     bad.append(f"{path.relative_to(ROOT)}:{line} imports {name}")
     assert not bad, "layering violated:\n" + "\n".join(bad)
+
+
+PRODUCT = ("io", "nerf", "segmentation", "editor", "cli.py", "__init__.py")
+NOT_PRODUCT = ("cloudstudio.bench", "cloudstudio.tests", "tests")
+# Imports of bench from the product that issue 17 removes (the bench subcommands are to be
+# registered from bench/ itself). Each entry must still be a real violation (checked below), so
+# the list can only shrink; when it is empty, delete it.
+PENDING_BENCH_IMPORTS = {"cli.py", "editor/ui/cli_commands.py",
+                         "editor/session/cli_commands.py"}
+
+
+def _product_sources() -> list[Path]:
+    return [p for name in PRODUCT for p in ([ROOT / name] if name.endswith(".py") else _sources(name))]
+
+
+def _is_not_product(name: str) -> bool:
+    return any(name == m or name.startswith(m + ".") for m in NOT_PRODUCT)
+
+
+def test_product_imports_neither_bench_nor_tests() -> None:
+    bad, pending = [], set()
+    for path in _product_sources():
+        rel = path.relative_to(ROOT).as_posix()
+        for name, line in _imports(path):
+            if _is_not_product(name):
+                if rel in PENDING_BENCH_IMPORTS and name.startswith("cloudstudio.bench"):
+                    pending.add(rel)
+                else:
+                    bad.append(f"{rel}:{line} imports {name}")
+    assert not bad, "the product imports bench or tests:\n" + "\n".join(bad)
+    stale = PENDING_BENCH_IMPORTS - pending
+    assert not stale, f"no longer import bench, drop them from PENDING_BENCH_IMPORTS: {sorted(stale)}"
 
 
 def test_gui_only_in_editor_ui() -> None:
@@ -64,6 +115,17 @@ def test_checker_sees_a_violation(tmp_path: Path) -> None:
     bad.write_text("from cloudstudio.nerf import model\nimport open3d.visualization.gui as gui\n")
     names = [n for n, _ in _imports(bad)]
     assert "cloudstudio.nerf" in names and "open3d.visualization.gui" in names
+
+
+def test_checker_resolves_relative_imports(tmp_path: Path) -> None:
+    # tmp_path stands for the checkout: io/x.py's "from ..bench import natlab" is cloudstudio.bench
+    (tmp_path / "io").mkdir()
+    src = tmp_path / "io" / "x.py"
+    src.write_text("from ..bench import natlab\nfrom . import cameras\nfrom .geometry import backproject\n")
+    names = [n for n, _ in _imports(src, tmp_path.resolve())]
+    assert "cloudstudio.bench" in names and "cloudstudio.bench.natlab" in names
+    assert "cloudstudio.io.cameras" in names and "cloudstudio.io.geometry.backproject" in names
+    assert _is_not_product("cloudstudio.bench.natlab") and not _is_not_product("cloudstudio.benchmarks")
 
 
 def test_cli_import_is_light() -> None:

@@ -18,9 +18,10 @@ import pytest
 import torch
 from cloudstudio.bench import nerf as bench_nerf
 from cloudstudio.bench import nerfstudio as bench_ns
+from cloudstudio.bench.data import data_dir
 from cloudstudio.io.errors import InputError
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA = data_dir()
 needs_data = pytest.mark.skipif(not (DATA / "cup").is_dir(), reason="shared data folder not present")
 
 

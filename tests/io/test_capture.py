@@ -2,7 +2,8 @@
 
 Test videos are made on the fly with cv2.VideoWriter ('mp4v', 'FFV1'; OpenCV cannot encode H.264
 here) from a synthetic collage with a sliding crop, so there is real image motion. Real captures
-come from /work/shared/data and are read in place.
+come from the shared data folder (cloudstudio.bench.data.data_dir: $CLOUDSTUDIO_DATA or
+../shared/data) and are read in place.
 """
 
 from __future__ import annotations
@@ -16,12 +17,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from cloudstudio.bench.data import data_dir
 from cloudstudio.io.capture import (CaptureConfig, extract_keyframes, natural_key, probe,
                                     working_resolution)
 from cloudstudio.io.errors import InputError, ProjectError
 from cloudstudio.io.keyframes import KeyframeSelector, sharpness, thin_uniform
 
-DATA = Path("/work/shared/data")
+DATA = data_dir()
 W, H = 320, 240  # test video size; also the analysis size, so motions are in these pixels
 
 

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from cloudstudio.bench.data import data_dir
 from cloudstudio.io import cameras as C
 from cloudstudio.io import dataset as D
 from cloudstudio.io.errors import InputError
 
-DATA = Path("/work/shared/data")
+DATA = data_dir()
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared data folder not present")
 
 

@@ -15,12 +15,13 @@ import cv2
 import numpy as np
 import pytest
 
+from cloudstudio.bench.data import data_dir
 from cloudstudio.cli import main
 from cloudstudio.io.errors import InputError, ProjectError, ReconstructionError, UserError
 from cloudstudio.io.ingest import ingest
 from cloudstudio.io.project import Project
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA = data_dir()
 FOUNTAIN = DATA / "strecha" / "fountain-P11" / "images"
 
 

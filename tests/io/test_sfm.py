@@ -8,10 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from cloudstudio.bench.data import data_dir
 from cloudstudio.io.errors import ReconstructionError
 from cloudstudio.io.sfm import SfMConfig, pair_list, run_sfm
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA = data_dir()
 FOUNTAIN = DATA / "strecha" / "fountain-P11"
 
 

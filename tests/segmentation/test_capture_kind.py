@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from cloudstudio.bench.data import data_dir
 from cloudstudio.segmentation.capture_kind import MAX_BEYOND, decide
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA = data_dir()
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
