@@ -52,6 +52,8 @@ def add_bench_parser(bsub) -> None:
     b.add_argument("--scale", type=float, default=d.scale,
                    help="render resolution factor (default: what the voxel needs, nerf.export.export_scale)")
     b.add_argument("--voxel", type=float, default=None, help="voxel size in metres (default: from extent)")
+    b.add_argument("--footprint-voxels", type=float, default=d.footprint_voxels,
+                   help=f"without --scale: voxels a pixel covers at the median distance (default {d.footprint_voxels})")
     b.add_argument("--threshold", type=float, default=THRESHOLD, help="distance threshold, m (default 0.02)")
     b.add_argument("--what", choices=("both", "mesh", "pointcloud"), default="both")
     b.add_argument("--proxy-views", type=int, default=20,
@@ -179,7 +181,8 @@ def _bake_all(project: Path, args: argparse.Namespace, gt: dict):
     tm = load_trained(project)
     cams = project_cameras(project, args.views or None)
     views, scale, voxel = render_export_views(tm, cams, ExportSettings(views=args.views, scale=args.scale,
-                                                                       voxel=args.voxel))
+                                                                       voxel=args.voxel,
+                                                                       footprint_voxels=args.footprint_voxels))
     args.voxel, args.render_scale = voxel, scale
     sources = {"field": (views, time.perf_counter() - t0)}
     if args.oracle:
@@ -226,6 +229,7 @@ def main(args: argparse.Namespace) -> int:
         result["proxy"] = _proxy(project, args, gt_mesh, gt_samples, visible)
     result["loadavg_after"] = Path("/proc/loadavg").read_text().split()[:3]
     result["settings"]["render_scale"] = getattr(args, "render_scale", args.scale)
+    result["settings"]["footprint_voxels"] = args.footprint_voxels
     _print_table(result)
     from cloudstudio.bench.machine_record import with_machine
     atomic_write_json(args.json, with_machine(result))
@@ -253,7 +257,7 @@ def _bench_object(project: Path, args: argparse.Namespace) -> int:
     import trimesh
     from cloudstudio.io.atomic import atomic_write_json
     from cloudstudio.nerf.export import ExportSettings
-    from cloudstudio.segmentation.export_cli import bake_object
+    from cloudstudio.segmentation.object_export import bake_object
 
     gt = json.loads((project / "gt.json").read_text())
     settings = ExportSettings(views=args.views, scale=args.scale, voxel=args.voxel)

@@ -97,6 +97,8 @@ def add_parser(bench_subparsers) -> None:
                    help="auto (default): this machine's calibrated compute plan, as `cloudstudio train` uses; "
                         "fixed: what the preset's config says (nerf/compute.py)")
     p.add_argument("--calibrate", action="store_true", help="with --compute auto: measure the plan again first")
+    p.add_argument("--keep-model", action="store_true",
+                   help="save the trained model into WORK/scene/model (a project `bench export --project` takes)")
     p.add_argument("--no-render-times", action="store_true", help="skip the render-time measurement")
     p.add_argument("--vs", choices=("nerfstudio",), default=None,
                    help="also run nerfstudio 1.1.5's nerfacto on the same data (bench/install_nerfstudio.sh)")
@@ -368,6 +370,10 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
         result["at_minutes"] = at_minutes
     if not getattr(args, "no_render_times", False):
         result["render_ms"] = render_times(trainer, scene, test_idx)
+    if getattr(args, "keep_model", False) and args.scene not in REAL_SCENES:
+        trainer.model_dir = work / "scene" / "model"
+        trainer.save()
+        print(f"Kept the model in {trainer.model_dir}", file=sys.stderr)
     del trainer
     if args.vs == "nerfstudio":
         from cloudstudio.bench.nerfstudio import add_nerfstudio

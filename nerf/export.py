@@ -30,6 +30,11 @@ class ExportCancelled(Exception):
     """The export was cancelled (cancel Event set); nothing was written."""
 
 
+# with scale None a pixel at the median distance covers this many voxels: each surface patch is
+# seen by several of the views, whose samples together fill every voxel (bench export measures it)
+FOOTPRINT_VOXELS = 2.0
+
+
 @dataclass(frozen=True)
 class ExportSettings:
     """views: None = every training view; scale: render resolution factor, None = what the voxel
@@ -41,6 +46,7 @@ class ExportSettings:
     voxel: float | None = None
     min_accumulation: float = 0.9
     device: str = "auto"
+    footprint_voxels: float = FOOTPRINT_VOXELS  # with scale None: a pixel covers this many voxels
 
 
 # the render scale the voxel needs (export_scale): a coarse probe of a few views first
@@ -50,14 +56,15 @@ MIN_SCALE, MAX_SCALE = 1 / 8, 0.5  # 0.5 was the fixed default before: never fin
 
 
 def export_scale(tm, cams: Sequence[tuple], voxel: float | None, min_accumulation: float = 0.9,
-                 cancel: threading.Event | None = None) -> tuple[float, float]:
+                 cancel: threading.Event | None = None, footprint_voxels: float = FOOTPRINT_VOXELS
+                 ) -> tuple[float, float]:
     """-> (render scale, voxel): the coarsest resolution at which a pixel's footprint at the
-    scene's median distance is no larger than the voxel (TSDF fusion and the voxel-averaged
-    point cloud keep nothing finer than a voxel, so finer pixels only cost time). The median
-    distance, and the voxel when not given (nerf.bake.default_voxel), come from a probe render
-    of PROBE_VIEWS views at PROBE_SCALE. Footprint of a pixel at distance t, rendered at scale
-    s of focal length f (pixels): t / (f s), so s = t_median / (f voxel), clipped to
-    [MIN_SCALE, MAX_SCALE]."""
+    scene's median distance is ``footprint_voxels`` voxels (TSDF fusion and the voxel-averaged
+    point cloud keep nothing finer than a voxel, and several views see each patch, so finer
+    pixels only cost time). The median distance, and the voxel when not given
+    (nerf.bake.default_voxel), come from a probe render of PROBE_VIEWS views at PROBE_SCALE.
+    Footprint of a pixel at distance t, rendered at scale s of focal length f (pixels):
+    t / (f s), so s = t_median / (f voxel footprint_voxels), clipped to [MIN_SCALE, MAX_SCALE]."""
     from cloudstudio.nerf.bake import BakeConfig, _views_points, default_voxel, render_rgbd
 
     probe_cams = [cams[k] for k in np.linspace(0, len(cams) - 1, min(PROBE_VIEWS, len(cams))).round().astype(int)]
@@ -71,7 +78,7 @@ def export_scale(tm, cams: Sequence[tuple], voxel: float | None, min_accumulatio
     if len(dist) == 0:
         return MAX_SCALE, voxel
     focal = float(np.median([min(intr.fx, intr.fy) for intr, _ in cams]))
-    scale = float(np.median(dist)) / (focal * voxel)
+    scale = float(np.median(dist)) / (focal * voxel * footprint_voxels)
     return float(np.clip(scale, MIN_SCALE, MAX_SCALE)), voxel
 
 
@@ -83,7 +90,7 @@ def render_export_views(tm, cams: Sequence[tuple], settings: ExportSettings, pro
     voxel = voxel if voxel is not None else settings.voxel
     scale = settings.scale
     if scale is None:
-        scale, voxel = export_scale(tm, cams, voxel, settings.min_accumulation, cancel)
+        scale, voxel = export_scale(tm, cams, voxel, settings.min_accumulation, cancel, settings.footprint_voxels)
     rgbd = render_rgbd(tm, cams, scale, cancel, _render_progress(progress))
     if rgbd is None or (cancel is not None and cancel.is_set()):
         raise ExportCancelled()

@@ -37,19 +37,25 @@ def _cams(n=12, f=100.0):
     (1.0, 0.125),   # would need 0.02: floored
 ])
 def test_scale_makes_the_pixel_footprint_the_voxel(probe, voxel, expected) -> None:
-    scale, v = export.export_scale(object(), _cams(), voxel)
+    scale, v = export.export_scale(object(), _cams(), voxel, footprint_voxels=1.0)
     assert scale == pytest.approx(expected) and v == voxel
-    assert probe == [(export.PROBE_VIEWS, export.PROBE_SCALE)]
+    # two voxels a pixel: half the scale (within the clip range)
+    half = export.export_scale(object(), _cams(), voxel, footprint_voxels=2.0)[0]
+    assert half == pytest.approx(np.clip(expected / 2 if expected < 0.5 else 2.0 / (100 * voxel) / 2,
+                                         export.MIN_SCALE, export.MAX_SCALE))
+    assert probe == [(export.PROBE_VIEWS, export.PROBE_SCALE)] * 2
 
 
 def test_without_a_voxel_the_probe_gives_it_too(probe) -> None:
     scale, voxel = export.export_scale(object(), _cams(3), None)
     assert probe == [(3, export.PROBE_SCALE)] and voxel > 0
-    assert scale == pytest.approx(np.clip(2.0 / (100 * voxel), export.MIN_SCALE, export.MAX_SCALE))
+    assert scale == pytest.approx(np.clip(2.0 / (100 * voxel * export.FOOTPRINT_VOXELS),
+                                          export.MIN_SCALE, export.MAX_SCALE))
 
 
 def test_settings_scale_skips_the_probe(probe) -> None:
     views, scale, voxel = export.render_export_views(object(), _cams(4), export.ExportSettings(scale=0.3))
     assert probe == [(4, 0.3)] and scale == 0.3 and voxel is None and len(views) == 4
-    views, scale, voxel = export.render_export_views(object(), _cams(4), export.ExportSettings(voxel=0.05))
+    settings = export.ExportSettings(voxel=0.05, footprint_voxels=1.0)
+    views, scale, voxel = export.render_export_views(object(), _cams(4), settings)
     assert probe[1:] == [(4, export.PROBE_SCALE), (4, 0.4)] and scale == pytest.approx(0.4) and voxel == 0.05
