@@ -183,9 +183,11 @@ def calibration_enabled() -> bool:
 
 
 def plan_for(cfg: NerfactoConfig, device: str = "auto", recalibrate: bool = False,
-             report=None) -> ComputePlan:
+             report=None, measure: bool = True) -> ComputePlan:
     """The plan to train / render ``cfg`` with on ``device`` (module docstring). ``report(text)``
-    (default: the log) hears what was chosen and why."""
+    (default: the log) hears what was chosen and why. ``measure`` False (a render in the
+    editor's window process, which must not spend seconds timing): a cached plan, else float32
+    heads with the config's chunk (safe on every CPU; never the config's bf16 heads)."""
     from cloudstudio.nerf.trainer import resolve_device
 
     say = report or _log.info
@@ -201,6 +203,8 @@ def plan_for(cfg: NerfactoConfig, device: str = "auto", recalibrate: bool = Fals
         say(f"Compute plan (measured on this machine {time.strftime('%Y-%m-%d', time.localtime(entry['created']))}): "
             f"{plan.describe()}")
         return plan
+    if not measure:
+        return ComputePlan((), 0, int(cfg.eval_num_rays_per_chunk), "fast")
     from cloudstudio.nerf.calibrate import calibrate
     result = calibrate(cfg)
     entry = {"plan": result.plan.to_dict(), "created": time.time(), "seconds": result.seconds,

@@ -77,13 +77,14 @@ class TrainedModel:
         return cls.from_state(ckpt.load_state_file(path, map_location=str(dev)), dev, str(path)).with_plan(plan, device)
 
     def with_plan(self, plan="auto", device: str = "auto") -> TrainedModel:
-        """Apply ``plan`` ("auto": plan_for this model's config on ``device``; None: nothing) to
-        the model (not the process); -> self."""
+        """Apply ``plan`` ("auto": this machine's cached plan for this model's config on
+        ``device``, float32 heads when none is cached yet: loading a model never stops to time
+        the machine; None: nothing) to the model (not the process); -> self."""
         if plan is None:
             return self
         from cloudstudio.nerf.compute import apply_plan, plan_for
         if isinstance(plan, str):
-            plan = plan_for(self.model.cfg, device)
+            plan = plan_for(self.model.cfg, device, measure=False)
         apply_plan(plan, self.model, process=False)
         return self
 

@@ -187,6 +187,16 @@ def test_an_unwritable_cache_still_gives_a_plan(calibrating, monkeypatch, tmp_pa
     assert len(calls) == 1
 
 
+def test_loading_a_model_never_stops_to_measure(calibrating, monkeypatch) -> None:
+    calls = _fake_calibrations(monkeypatch, ComputePlan(("color",), 1, 4096))
+    cfg = tiny_model_config()
+    cfg.field.mlp_bf16 = ("color",)  # an old checkpoint's config: bf16 would crawl on AVX2
+    assert plan_for(cfg, "cpu", measure=False) == ComputePlan((), 0, cfg.eval_num_rays_per_chunk, "fast")
+    assert not calls
+    plan_for(cfg, "cpu", report=lambda s: None)  # a training measures and caches it
+    assert plan_for(cfg, "cpu", measure=False) == ComputePlan(("color",), 1, 4096) and len(calls) == 1
+
+
 def test_fixed_mode_never_calibrates(monkeypatch) -> None:
     monkeypatch.setenv("CLOUDSTUDIO_COMPUTE", "fixed")
     calls = _fake_calibrations(monkeypatch, ComputePlan(threads=1))

@@ -67,20 +67,14 @@ def test_project_without_model_says_train_first(tmp_path) -> None:
 def test_briefly_trained_field_segments_without_crashing(tmp_path) -> None:
     """8 training steps: depth is mostly noise, yet segmenting gives finite labels that save."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    import importlib.util
-    from pathlib import Path
-
     from cloudstudio.io.synthetic import write_scene
     from cloudstudio.nerf.cli_commands import build_trainer
     from cloudstudio.segmentation.pipeline import segment
     from cloudstudio.segmentation.scene import PanopticScene
+    from helpers.training import tiny_config
 
-    spec = importlib.util.spec_from_file_location(
-        "_tt", Path(__file__).resolve().parents[1] / "nerf" / "test_trainer.py")
-    tt = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tt)
     root = write_scene(tmp_path / "room", "room-table_top-0", n_views=10, width=64, height=48).root
-    build_trainer(root, tt.tiny_config(max_steps=8)).run()
+    build_trainer(root, tiny_config(max_steps=8)).run()
     src = NerfDepthSource(root, max_views=6)
     scene, times = segment(src, src.c2w[src.indices])
     assert np.all(np.isfinite(scene.field.points)) and set(times) >= {"fusion", "stuff", "things"}
