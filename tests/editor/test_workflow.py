@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 from pathlib import Path
 
@@ -10,16 +9,12 @@ import pytest
 from cloudstudio.editor import workflow
 from cloudstudio.nerf import checkpoint as ckpt
 from cloudstudio.nerf.trainer import TrainConfig
-
-ROOT = Path(__file__).resolve().parents[1]  # tests/
+from helpers.training import tiny_config
 
 
 def _tiny(max_steps: int) -> TrainConfig:
-    """tests/nerf/test_trainer.py's tiny cpu-fast config (one definition for the tests)."""
-    spec = importlib.util.spec_from_file_location("_tt_workflow", ROOT / "nerf" / "test_trainer.py")
-    tt = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tt)
-    return tt.tiny_config(max_steps=max_steps)
+    """The tests' tiny cpu-fast config (helpers/training.py)."""
+    return tiny_config(max_steps=max_steps)
 
 
 def test_an_ingested_demo_project_is_reused(tmp_path: Path, monkeypatch) -> None:
@@ -40,7 +35,7 @@ def test_an_ingested_demo_project_is_reused(tmp_path: Path, monkeypatch) -> None
 def test_train_project_resumes_with_the_models_own_config(tmp_path: Path) -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from cloudstudio.io.synthetic import write_scene
-    from cloudstudio.nerf.cli_commands import build_trainer
+    from cloudstudio.nerf.training import build_trainer
     root = write_scene(tmp_path / "room", "bench-room", n_views=8, width=32, height=24).transforms.parent
     first = build_trainer(root, _tiny(max_steps=3))
     first.run()

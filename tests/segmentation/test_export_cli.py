@@ -1,24 +1,19 @@
 """`cloudstudio export` and one-object exports: the errors a user meets (no model, no labels,
 unknown id) and `--object` on a small fixture: a box standing in a closed room, its labels made
-from the exact geometry, the views ray-cast exactly (tests/nerf/test_bake.py) in place of a
+from the exact geometry, the views ray-cast exactly (tests/helpers/rooms.py) in place of a
 trained field, so every exported point can be checked against the box."""
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 from cloudstudio.io.errors import InputError
 from cloudstudio.io.export import read_mesh, read_point_cloud
 from cloudstudio.segmentation import export_cli
+from helpers.rooms import look_at, raycast_views, room_box
 
-_spec = importlib.util.spec_from_file_location(
-    "_tb_export", Path(__file__).resolve().parent.parent / "nerf" / "test_bake.py")
-tb = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tb)
 
 BOX_LO, BOX_HI = np.array([0.2, -0.3, 0.0]), np.array([0.6, 0.1, 0.4])  # stands on the floor
 BOX_COLOUR = (40, 90, 220)
@@ -37,8 +32,8 @@ def _cameras():
     intr = Intrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
     centre = (BOX_LO + BOX_HI) / 2
     ring = [centre + [0.8 * np.cos(a), 0.8 * np.sin(a), 0.6] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
-    cams = [(intr, tb.look_at(np.asarray(c), centre)) for c in ring]
-    cams.append((intr, tb.look_at(np.array([-0.8, 0.8, 1.5]), np.array([-1.0, 1.0, 2.0]))))  # sees no box
+    cams = [(intr, look_at(np.asarray(c), centre)) for c in ring]
+    cams.append((intr, look_at(np.array([-0.8, 0.8, 1.5]), np.array([-1.0, 1.0, 2.0]))))  # sees no box
     return cams
 
 
@@ -54,7 +49,7 @@ def project(tmp_path, monkeypatch):
     (tmp_path / "model").mkdir()
     (tmp_path / "model" / "checkpoint.pt").write_bytes(b"stand-in")
     box = trimesh.creation.box(bounds=np.stack([BOX_LO, BOX_HI]))
-    room_pts, _ = trimesh.sample.sample_surface(tb.room_box(), 30000, seed=1)
+    room_pts, _ = trimesh.sample.sample_surface(room_box(), 30000, seed=1)
     box_pts, _ = trimesh.sample.sample_surface(box, 4000, seed=2)
     field = LabelField(np.concatenate([room_pts, box_pts]),
                        np.concatenate([np.full(len(room_pts), 1), np.full(len(box_pts), 2)]), 0.05)
@@ -63,7 +58,7 @@ def project(tmp_path, monkeypatch):
 
     def fake_render(tm, cams, scale, cancel=None, progress=None):
         rendered.append(len(cams))
-        views = tb.raycast_views([tb.room_box(), box], cams, [(200, 60, 40), BOX_COLOUR])
+        views = raycast_views([room_box(), box], cams, [(200, 60, 40), BOX_COLOUR])
         for k in range(len(views)):
             if progress:
                 progress(k + 1, len(views))

@@ -10,17 +10,16 @@ import pytest
 from cloudstudio.io.errors import InputError
 from cloudstudio.segmentation.proposals import GraphProposer, check_regions, load_proposer
 from cloudstudio.segmentation.split2d import Split2DConfig, split_by_2d_boundaries
-
-from tests.segmentation.test_split2d import VOXEL, _plane_points, _spots, _views
+from helpers.plane_views import VOXEL, plane_points, plane_views, spots
 
 RED, BLUE = np.array([170, 40, 40], np.uint8), np.array([40, 60, 170], np.uint8)
 
 
 def _two_colour_scene():
-    colour = lambda x, y: np.where(_spots(x, y), 20, np.where((x < 0)[..., None], RED, BLUE)).astype(np.uint8)
-    pts, x = _plane_points()
+    colour = lambda x, y: np.where(spots(x, y), 20, np.where((x < 0)[..., None], RED, BLUE)).astype(np.uint8)
+    pts, x = plane_points()
     colours = np.where((x < 0)[:, None], RED / 255.0, BLUE / 255.0)
-    return pts, x, colours, _views(colour)
+    return pts, x, colours, plane_views(colour)
 
 
 def test_the_proposers_regions_decide_the_split() -> None:

@@ -5,45 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from cloudstudio.io.cameras import Intrinsics
 from cloudstudio.segmentation.split2d import Split2DConfig, split_by_2d_boundaries
-
-INTR = Intrinsics(160, 120, 120.0, 120.0, 80.0, 60.0)
-VOXEL = 0.02
-
-
-def _views(colour_of, n: int = 6) -> list:
-    """Cameras on a small arc looking along +z at the plane z = 2; rgb from ``colour_of(x, y)``."""
-    views = []
-    v, u = np.mgrid[0:INTR.height, 0:INTR.width]
-    for k in range(n):
-        c2w = np.eye(4)
-        c2w[:3, 3] = [0.3 * (k / (n - 1) - 0.5), 0.1 * np.sin(k), 0.0]
-        # pixel centre ray (x_n, y_n, 1) from the centre meets z = 2 at depth 2
-        x = c2w[0, 3] + 2.0 * (u + 0.5 - INTR.cx) / INTR.fx
-        y = c2w[1, 3] + 2.0 * (v + 0.5 - INTR.cy) / INTR.fy
-        views.append((colour_of(x, y), np.full(x.shape, 2.0, np.float32), INTR, c2w))
-    return views
-
-
-def _plane_points() -> tuple[np.ndarray, np.ndarray]:
-    g = np.arange(-0.6, 0.6, VOXEL) + VOXEL / 2
-    x, y = np.meshgrid(g, g[: len(g) * 3 // 4])
-    pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, 2.0)], 1)
-    return pts, x.ravel()
-
-
-def _spots(x, y):
-    """Dark confetti fixed on the surface (so it moves with the surface between views)."""
-    return (np.sin(37 * x) * np.sin(41 * y) > 0.9)[..., None]
+from helpers.plane_views import VOXEL, plane_points, plane_views, spots
 
 
 def test_two_colours_are_split_at_the_edge() -> None:
     red, blue = np.array([170, 40, 40], np.uint8), np.array([40, 60, 170], np.uint8)
-    colour = lambda x, y: np.where(_spots(x, y), 20, np.where((x < 0)[..., None], red, blue)).astype(np.uint8)
-    pts, x = _plane_points()
+    colour = lambda x, y: np.where(spots(x, y), 20, np.where((x < 0)[..., None], red, blue)).astype(np.uint8)
+    pts, x = plane_points()
     colours = np.where((x < 0)[:, None], red / 255.0, blue / 255.0)
-    parts = split_by_2d_boundaries([np.arange(len(pts))], pts, colours, _views(colour), VOXEL)
+    parts = split_by_2d_boundaries([np.arange(len(pts))], pts, colours, plane_views(colour), VOXEL)
     assert len(parts) == 2
     # each part lies on one side of x = 0, give or take the two voxels next to the edge
     for p in parts:
@@ -54,18 +25,18 @@ def test_two_colours_are_split_at_the_edge() -> None:
 
 def test_one_material_with_texture_stays_whole() -> None:
     base = np.array([150, 120, 60], np.uint8)
-    colour = lambda x, y: np.where(_spots(x, y), 20, base).astype(np.uint8)
-    pts, _ = _plane_points()
+    colour = lambda x, y: np.where(spots(x, y), 20, base).astype(np.uint8)
+    pts, _ = plane_points()
     parts = split_by_2d_boundaries([np.arange(len(pts))], pts, np.tile(base / 255.0, (len(pts), 1)),
-                                   _views(colour), VOXEL)
+                                   plane_views(colour), VOXEL)
     assert len(parts) == 1 and len(parts[0]) == len(pts)
 
 
 def test_disabled_or_without_views_returns_the_clusters() -> None:
-    pts, _ = _plane_points()
+    pts, _ = plane_points()
     c = [np.arange(len(pts))]
     assert split_by_2d_boundaries(c, pts, np.zeros_like(pts), [], VOXEL)[0] is c[0]
-    out = split_by_2d_boundaries(c, pts, np.zeros_like(pts), _views(lambda x, y: np.zeros(x.shape + (3,), np.uint8)),
+    out = split_by_2d_boundaries(c, pts, np.zeros_like(pts), plane_views(lambda x, y: np.zeros(x.shape + (3,), np.uint8)),
                                  VOXEL, Split2DConfig(enabled=False))
     assert len(out) == 1
 
