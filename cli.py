@@ -115,14 +115,17 @@ def _cmd_cameras(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.suite == "sfm":
-        from cloudstudio.bench.sfm import main as bench_sfm
-        return bench_sfm(args)
-    if args.suite == "hashgrid":
-        from cloudstudio.bench.hashgrid import main as bench_hashgrid
-        return bench_hashgrid(args)
-    raise SystemExit(f"unknown benchmark suite {args.suite}")
+def _add_bench(sub) -> None:
+    """`cloudstudio bench ...`: the benchmarks register their own subcommands (bench/cli.py).
+    This is the one place the product reaches bench, and only here, when the parser is built; a
+    package installed without bench/ simply has no `bench` command."""
+    try:
+        from cloudstudio.bench.cli import add_parsers
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("cloudstudio.bench", "cloudstudio.bench.cli"):
+            raise
+        return
+    add_parsers(sub)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,6 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Phone video of a room -> cameras, radiance field, labels, edits and exports.")
     parser.add_argument("--version", action="version", version=f"cloudstudio {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # the defaults live in the stages' own dataclasses and modules (light imports: no torch)
+    from cloudstudio.editor.workflow import DEMO_MINUTES
+    from cloudstudio.io.capture import CaptureConfig
+    from cloudstudio.io.sfm import SfMConfig
+    capture, sfm = CaptureConfig(), SfMConfig()
 
     p = sub.add_parser("ingest", help="video or photo folder -> new project with cameras",
                        description="Pick sharp keyframes from a video (H.264, HEVC, mp4v, VP9 ...) or "
@@ -140,9 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", required=True, help="project folder to create (must not exist)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing project (only once the new one is complete)")
-    p.add_argument("--max-frames", type=int, default=150, help="keyframe budget (default 150)")
-    p.add_argument("--max-side", type=int, default=1280, help="working resolution, longest side px")
-    p.add_argument("--sfm-side", type=int, default=1280, help="longest side px used for SIFT")
+    p.add_argument("--max-frames", type=int, default=capture.max_frames,
+                   help=f"keyframe budget (default {capture.max_frames})")
+    p.add_argument("--max-side", type=int, default=capture.max_side, help="working resolution, longest side px")
+    p.add_argument("--sfm-side", type=int, default=sfm.max_image_side, help="longest side px used for SIFT")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_ingest)
 
@@ -167,9 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "radiance field (cpu-fast) for a few minutes, export a point cloud and a mesh, and open "
                        "the editor on it. A second run reuses what the first one made.")
     p.add_argument("--out", default="cloudstudio-demo", help="folder for the demo (default ./cloudstudio-demo)")
-    p.add_argument("--minutes", type=float, default=3.0,
-                   help="total training time in minutes (default 3; 0 = cameras only); a second run "
-                   "reuses the model and trains only up to that total")
+    p.add_argument("--minutes", type=float, default=DEMO_MINUTES,
+                   help=f"total training time in minutes (default {DEMO_MINUTES:g}; 0 = cameras only); a second "
+                   "run reuses the model and trains only up to that total")
     p.add_argument("--rebuild", action="store_true", help="render and ingest the demo room again")
     p.add_argument("--no-export", action="store_true", help="skip the point cloud and mesh exports")
     p.add_argument("--lang", choices=("en", "es"), default="en", help="editor language (default en)")
@@ -183,49 +192,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_synth)
 
-    p = sub.add_parser("bench", help="benchmarks: speed against error")
-    bsub = p.add_subparsers(dest="suite", metavar="SUITE", required=True)
-    b = bsub.add_parser("sfm", help="SfM registered fraction and pose error against time")
-    b.add_argument("--scene", required=True,
-                   help="synthetic, fountain-P11, Herz-Jesus-P8, beer or room_video")
-    b.add_argument("--json", help="write the figures to this JSON file")
-    b.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
-    b.add_argument("--work", default=None, help="keep working files here (default: a temp folder)")
-    b.add_argument("--max-side", type=int, default=None, help="working resolution (default: ingest's)")
-    b.add_argument("--sfm-side", type=int, default=None, help="SIFT resolution (default: ingest's)")
-    b.add_argument("--first-octave", type=int, choices=(-1, 0), default=None,
-                   help="SIFT first octave: -1 upsamples 2x first (default: 0 for video, -1 for photos)")
-    b.add_argument("--refine-pp", choices=("yes", "no"), default=None,
-                   help="refine the principal point in bundle adjustment (default: photos yes, video no)")
-    p.set_defaults(func=_cmd_bench)
-
-    from cloudstudio.bench.hashgrid import add_parser as add_hashgrid_bench
-    add_hashgrid_bench(bsub)
-    from cloudstudio.bench.nerf import add_parser as add_nerf_bench
-    add_nerf_bench(bsub)
-    from cloudstudio.bench.nerf_lockstep import add_parser as add_lockstep_bench
-    add_lockstep_bench(bsub)
-    from cloudstudio.bench.calibration import add_parser as add_calibration_bench
-    add_calibration_bench(bsub)
+    _add_bench(sub)
     from cloudstudio.nerf.cli_commands import add_parsers as add_nerf
     add_nerf(sub)
     from cloudstudio.nerf.doctor_cli import add_parsers as add_doctor
     add_doctor(sub)
-    from cloudstudio.segmentation.cli_commands import add_bench_parser as add_panoptic_bench
     from cloudstudio.segmentation.cli_commands import add_parsers as add_segment
     add_segment(sub)
-    add_panoptic_bench(bsub)
     from cloudstudio.segmentation.export_cli import add_parsers as add_export
     add_export(sub)
-    from cloudstudio.bench.export import add_bench_parser as add_export_bench
-    add_export_bench(bsub)
-    from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers as add_session
+    from cloudstudio.editor.session.cli_commands import add_parsers as add_session
     add_session(sub)
-    add_bench_parser(bsub)
-    from cloudstudio.editor.ui.cli_commands import add_bench_parser as add_editor_bench
     from cloudstudio.editor.ui.cli_commands import add_parsers as add_editor
     add_editor(sub)
-    add_editor_bench(bsub)
     return parser
 
 

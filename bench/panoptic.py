@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 DEFAULT_SIZE = (320, 240)
-# the after-training default is `segment`'s own (segmentation.cli_commands: 12 views of about
+# the after-training default is `segment`'s own (segmentation.labelling: 12 views of about
 # 320x240 pixels, the synthetic rooms' full size); the sweep varies the render scale and views
 NERF_SWEEP = ((0.4, 12), (0.7, 12), (1.0, 8), (1.0, 16))
 SCORE_SCALE = 1.0                       # test views are scored at their own resolution
@@ -83,15 +83,9 @@ def evaluate(scene_dir: Path, voxel: float | None = None, max_views: int | None 
 
 def train_room(scene_dir: Path, minutes: float, preset: str = "cpu-fast", log=print) -> dict:
     """Train (or resume up to ``minutes`` in total) the field of a synthetic scene folder on the CPU."""
-    from cloudstudio.nerf import checkpoint as ckpt
-    from cloudstudio.nerf.cli_commands import build_trainer
-    from cloudstudio.nerf.trainer import TrainConfig
+    from cloudstudio.nerf.training import build_trainer, resume_or_preset
 
-    model_dir = scene_dir / "model"
-    if ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
-        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"))
-    else:
-        cfg = TrainConfig.for_preset(preset)
+    cfg, _saved = resume_or_preset(scene_dir / "model", preset)
     cfg.minutes, cfg.device = minutes, "cpu"
     trainer = build_trainer(scene_dir, cfg)
     trainer.resume()
@@ -166,9 +160,9 @@ def _nerf_test_views(scene_dir: Path, model_src, score_scale: float = SCORE_SCAL
 
 def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bool = True, log=print,
              scale: float | None = None, score_scale: float = SCORE_SCALE) -> dict:
-    """``scale`` None: what `segment` renders (segmentation.cli_commands.ROOM_PIXELS)."""
+    """``scale`` None: what `segment` renders (segmentation.labelling.ROOM_PIXELS)."""
     from cloudstudio.io.synthetic import write_scene
-    from cloudstudio.segmentation.cli_commands import DEFAULT_VIEWS, ROOM_PIXELS, scale_for
+    from cloudstudio.segmentation.labelling import DEFAULT_VIEWS, ROOM_PIXELS, scale_for
 
     scene_dir = work / name
     if not (scene_dir / "gt.json").is_file():

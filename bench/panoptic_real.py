@@ -57,15 +57,10 @@ def prepare(name: str, work: Path) -> Path:
 
 
 def _train(project: Path, minutes: float, image_scale: float, log) -> dict:
-    from cloudstudio.nerf import checkpoint as ckpt
-    from cloudstudio.nerf.cli_commands import build_trainer
-    from cloudstudio.nerf.trainer import TrainConfig
+    from cloudstudio.nerf.training import CPU_PRESET, build_trainer, resume_or_preset
 
-    model_dir = project / "model"
-    if ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
-        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"))
-    else:
-        cfg = TrainConfig.for_preset("cpu-fast")
+    cfg, saved = resume_or_preset(project / "model", CPU_PRESET)
+    if not saved:
         cfg.image_scale = image_scale
     cfg.minutes, cfg.device = minutes, "cpu"
     trainer = build_trainer(project, cfg)

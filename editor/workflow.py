@@ -22,9 +22,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cloudstudio.nerf.training import CPU_PRESET
+
 Progress = Callable[[str, int, int], None]
 
 DEMO_MINUTES = 3.0  # long enough for a recognisable room with cpu-fast on a 2-core laptop
+DEMO_PRESET = CPU_PRESET  # the demo trains on a laptop's CPU
 
 
 @dataclass
@@ -50,25 +53,18 @@ def ensure_demo_project(out: Path, rebuild: bool = False, progress: Progress | N
     return summary.project, summary.lines()
 
 
-def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None = DEMO_MINUTES,
+def train_project(project: Path, preset: str = DEMO_PRESET, minutes: float | None = DEMO_MINUTES,
                   control=None, on_progress: Callable | None = None, early_stop: bool = True) -> dict:
     """Train (or resume) PROJECT/model; returns the record stored in project.json's stages["train"].
 
     A model already trained with another preset is resumed with its own preset (its config wins),
     so re-running the demo never throws a model away. ``on_progress(nerf.trainer.Progress)`` runs on
     this thread after every step."""
-    from cloudstudio.nerf import checkpoint as ckpt
-    from cloudstudio.nerf.cli_commands import build_trainer, train_stage
     from cloudstudio.nerf.proxy import try_save_trainer_proxy
-    from cloudstudio.nerf.trainer import TrainConfig
+    from cloudstudio.nerf.training import build_trainer, resume_or_preset, run_record, train_stage
 
     project = Path(project)
-    model_dir = project / "model"
-    if ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
-        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"),
-                                    str(model_dir / ckpt.CONFIG_NAME))
-    else:
-        cfg = TrainConfig.for_preset(preset)
+    cfg, _saved = resume_or_preset(project / "model", preset)
     cfg.minutes, cfg.early_stop = minutes, early_stop
     trainer = build_trainer(project, cfg, control)
     resumed = trainer.resume()
@@ -77,9 +73,7 @@ def train_project(project: Path, preset: str = "cpu-fast", minutes: float | None
         why = try_save_trainer_proxy(project, trainer)  # the editor shows it on opening, no bake
         if why is not None:
             logging.getLogger(__name__).warning("could not save the viewport proxy: %s", why)
-        record.update({"reason": summary.reason.value, "steps": summary.steps,
-                       "train_seconds": round(summary.seconds, 1), "eval_psnr": summary.eval_psnr,
-                       "preset": cfg.preset, "compute_plan": trainer.plan.to_dict()})
+        record.update(run_record(trainer, summary))
         return dict(record)
 
 
@@ -100,7 +94,7 @@ def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = Fals
     project, lines = ensure_demo_project(out, rebuild, progress)
     result = FlowResult(project, list(lines))
     if minutes > 0:
-        rec = train_project(project, "cpu-fast", minutes, control, on_train_progress)
+        rec = train_project(project, DEMO_PRESET, minutes, control, on_train_progress)
         result.train_record = rec
         psnr = "n/a" if rec.get("eval_psnr") is None else f"{rec['eval_psnr']:.2f} dB"
         result.lines.append(f"Trained:            {rec['steps']} steps, {rec['train_seconds'] / 60:.1f} min "

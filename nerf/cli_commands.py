@@ -3,6 +3,8 @@
 ``add_parsers(subparsers)`` adds both to the CLI's subparsers; each sets ``func`` to a function
 taking the parsed Namespace and returning the exit status (0 done, 130 stopped by Ctrl-C after
 saving a checkpoint). Heavy imports (torch) happen inside the commands, so `--help` stays instant.
+The training stage itself (config, trainer, stage record) is nerf.training; this module parses,
+prints and handles Ctrl-C.
 
 train: the preset defaults to cpu-fast on a CPU and nerfacto with CUDA; resumes from
 PROJECT/model/checkpoint.pt when there is one (with the config it was started
@@ -16,7 +18,6 @@ render: depth is written as a 16-bit PNG holding the distance along the ray in c
 from __future__ import annotations
 
 import argparse
-import contextlib
 import io
 import json
 import sys
@@ -25,14 +26,16 @@ from pathlib import Path
 
 def add_parsers(sub) -> None:
     """Add `train` and `render` to an argparse subparsers object."""
+    from cloudstudio.nerf.config import METHODS, PRESET_NAMES  # light: no torch
+
     p = sub.add_parser("train", help="train the radiance field (nerfacto) of a project",
                        description="Train nerfacto on the project's cameras, with checkpoints in "
                        "PROJECT/model/; resumes from the last checkpoint after a crash, a kill or Ctrl-C.")
     p.add_argument("project", help="project folder (from `cloudstudio ingest` or `import`)")
-    p.add_argument("--preset", choices=("nerfacto", "cpu-fast", "big"), default=None,
+    p.add_argument("--preset", choices=PRESET_NAMES, default=None,
                    help="model preset (default: cpu-fast when training on a CPU, nerfacto with CUDA; "
                    "a resumed run keeps its own)")
-    p.add_argument("--method", choices=("nerfacto", "depth-nerfacto"), default=None,
+    p.add_argument("--method", choices=METHODS, default=None,
                    help="nerfacto (default) or depth-nerfacto (sparse SfM depth as extra supervision); "
                    "a resumed run keeps its own")
     p.add_argument("--minutes", type=float, default=None, help="training-time budget in minutes (total)")
@@ -69,13 +72,12 @@ def add_parsers(sub) -> None:
 
 # ---------------------------------------------------------------------------------- train
 def _train_config(args: argparse.Namespace, model_dir: Path):
+    """The run's TrainConfig (nerf.training.resume_or_preset) with the flags applied."""
     from cloudstudio.io.errors import InputError
-    from cloudstudio.nerf import checkpoint as ckpt
-    from cloudstudio.nerf.trainer import TrainConfig
+    from cloudstudio.nerf.training import resume_or_preset
 
-    if ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
-        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"),
-                                    str(model_dir / ckpt.CONFIG_NAME))
+    cfg, saved = resume_or_preset(model_dir, args.preset, getattr(args, "method", None), args.device or "auto")
+    if saved:
         if args.preset is not None and args.preset != cfg.preset:
             raise InputError(f"The model in '{model_dir}' was trained with --preset {cfg.preset}.",
                              f"Resume it without --preset, or pass --fresh to start over with {args.preset}.")
@@ -83,8 +85,6 @@ def _train_config(args: argparse.Namespace, model_dir: Path):
             raise InputError(f"The model in '{model_dir}' was trained with --method {cfg.method}.",
                              f"Resume it without --method, or pass --fresh to start over with {args.method}.")
     else:
-        cfg = TrainConfig.for_preset(args.preset or default_preset(args.device or "auto"),
-                                     getattr(args, "method", None) or "nerfacto")
         if args.seed is not None:
             cfg.seed = args.seed
         if args.image_scale is not None:
@@ -97,54 +97,6 @@ def _train_config(args: argparse.Namespace, model_dir: Path):
     if args.no_early_stop:
         cfg.early_stop = False
     return cfg
-
-
-def default_preset(device: str) -> str:
-    """cpu-fast when training runs on a CPU, nerfacto on a CUDA GPU."""
-    from cloudstudio.nerf.trainer import resolve_device
-    return "nerfacto" if resolve_device(device).type == "cuda" else "cpu-fast"
-
-
-@contextlib.contextmanager
-def train_stage(project: Path, trainer, cfg, resumed: bool, who: str = "train"):
-    """The project's "train" stage record and log around a training run (`cloudstudio train`, the
-    demo, the editor's training process): logs the config at the start and every held-out
-    evaluation, yields the record dict to fill. A bare dataset folder (transforms.json, no
-    project.json) gets a plain dict and no log."""
-    from cloudstudio.io.project import PROJECT_FILE, Project
-    from cloudstudio.nerf.trainer import CallbackPoint
-    proj = Project.open(project) if (Path(project) / PROJECT_FILE).is_file() else None
-    stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
-    try:
-        with stage as record:
-            if proj is not None:
-                log = proj.logger()
-                log.info("%s: resumed=%s at step %d, config %s", who, resumed, trainer.step_count,
-                         json.dumps(json.loads(cfg.to_json())))
-                trainer.add_callback(CallbackPoint.AFTER_EVAL, lambda t, step: log.info(
-                    "train: step %d, %.1f s, held-out PSNR %.3f dB", step, t.train_seconds, t.last_eval_psnr))
-            yield record
-    finally:
-        if proj is not None:
-            proj.close_log()
-
-
-def build_trainer(project: Path, cfg, control=None, plan="auto", recalibrate: bool = False, report=None):
-    """Trainer for a project: its scene, train/held-out split, model frame and model folder.
-    ``plan``: "auto" = this machine's calibrated ComputePlan (nerf/compute.py plan_for: cached,
-    measured on first use or with ``recalibrate``; ``report(text)`` hears the choice), None =
-    what the config says, or a ComputePlan."""
-    from cloudstudio.nerf.data import RayDataset, load_project_scene, model_similarity
-    from cloudstudio.nerf.trainer import Trainer
-
-    scene = load_project_scene(project)
-    to_model = model_similarity(scene)
-    train = RayDataset(scene, scene.train_indices, to_model, cfg.image_scale)
-    held = RayDataset(scene, scene.test_indices, to_model, cfg.image_scale) if scene.test_indices else None
-    if isinstance(plan, str):
-        from cloudstudio.nerf.compute import plan_for
-        plan = plan_for(cfg.model, cfg.device, recalibrate=recalibrate, report=report)
-    return Trainer(cfg, train, held, project / "model", control, plan=plan)
 
 
 class _ProgressBar:
@@ -193,20 +145,17 @@ def _run_with_sigint(trainer, bar):
 def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
     """Print the outcome; returns the figures recorded in project.json's stages["train"]."""
     from cloudstudio.nerf.evaluate import evaluate_views
+    from cloudstudio.nerf.training import WARMUP_STEPS, run_record, speed_record, step_speeds
     psnr = "n/a" if summary.eval_psnr is None else f"{summary.eval_psnr:.2f} dB"
     print(f"Stopped ({summary.reason.value}) at step {summary.steps} after {summary.seconds / 60:.1f} min "
           f"of training; held-out PSNR {psnr}. Model: {model_dir}")
-    record = {"reason": summary.reason.value, "steps": summary.steps, "train_seconds": round(summary.seconds, 1),
-              "eval_psnr": summary.eval_psnr, "preset": trainer.cfg.preset, "compute_plan": trainer.plan.to_dict()}
-    timed = trainer.step_seconds[4:]  # the first steps include one-off allocation and warm-up
-    if timed:
-        import statistics
-        per_step, cpu = statistics.median(timed), statistics.median(trainer.step_cpu_seconds[4:])
-        record.update(seconds_per_step=round(per_step, 4), cpu_seconds_per_step=round(cpu, 4))
-        mean = statistics.fmean(timed)
-        record["mean_seconds_per_step"] = round(mean, 4)
+    record = run_record(trainer, summary)
+    speeds = step_speeds(trainer)
+    if speeds is not None:
+        per_step, cpu, mean = speeds
+        record.update(speed_record(trainer))
         print(f"Speed: median {per_step:.3f} s/step (mean {mean:.3f}; {cpu:.3f} CPU-s/step, {torch_threads()} "
-              f"threads) over steps 5-{len(trainer.step_seconds)} of this session "
+              f"threads) over steps {WARMUP_STEPS + 1}-{len(trainer.step_seconds)} of this session "
               f"({trainer.cfg.model.train_num_rays_per_batch / per_step:.0f} rays/s, device {trainer.device})")
     if final_eval and trainer.eval_data is not None:
         scores = evaluate_views(trainer.model, trainer.eval_data)
@@ -216,18 +165,17 @@ def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import shutil
-
     from cloudstudio.nerf.trainer import (
         StopReason,
         TrainControl,
         TrainingDiverged,
     )
+    from cloudstudio.nerf.training import build_trainer, discard_model, train_stage
 
     project = Path(args.project)
     model_dir = project / "model"
-    if args.fresh and model_dir.exists():
-        shutil.rmtree(model_dir)
+    if args.fresh:
+        discard_model(project)
     cfg = _train_config(args, model_dir)
     trainer = build_trainer(project, cfg, TrainControl(), recalibrate=getattr(args, "calibrate", False),
                             report=lambda text: print(text, file=sys.stderr))

@@ -18,14 +18,16 @@ Protocol: one JSON object per line (``parse_event`` checks each line the parent 
   ``{"event": "proxy", "path": str, "step": int, "points": int}`` the viewport's proxy cloud
   baked from that snapshot (nerf.bake.bake_proxy) in an .npz (``points`` (N, 3) float32 capture
   coordinates, ``colors`` (N, 3) uint8, ``step``; ``load_proxy`` reads it), every
-  ``--proxy-every`` seconds and at the end (so the editor shows the final one when it next opens
-  the project, without baking it again)
+  ``ProcessSettings.proxy_every_s`` seconds and at the end (so the editor shows the final one when
+  it next opens the project, without baking it again)
   ``{"event": "done", "record": {reason, steps, train_seconds, eval_psnr, preset}}`` (always last
   on success; the checkpoint is saved before it)
   ``{"event": "error", "user": bool, "what": str, "fix": str, "detail": str}`` (last on failure)
 - parent -> child (its stdin): ``pause``, ``resume``, ``cancel`` (stop after this step, save,
   report done with reason "cancelled"). End of input means the parent has gone: cancel.
 SIGINT and SIGTERM also cancel.
+Arguments: the project folder, ``--config`` a TrainConfig JSON file, ``--settings`` a
+``ProcessSettings`` JSON object (how often to report; its defaults are the editor's).
 
 Units: seconds, decibels. Thread affinity: ``TrainProcess`` methods from one thread of the
 parent (the editor's training job); the child runs ``child_main`` on its main thread plus one
@@ -35,11 +37,13 @@ thread that reads commands.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +56,43 @@ SNAPSHOT_NAME = "preview.pt"
 
 class ProtocolError(ValueError):
     """A line from the training process that is not a valid event."""
+
+
+@dataclass(frozen=True)
+class ProcessSettings:
+    """How the training process reports to its parent (sent to it as JSON, like the
+    TrainConfig); the only place these defaults live. Seconds; ``proxy_every_s`` < 0: no
+    proxies; ``proxy_views``: capture cameras a proxy is baked from (nerf.proxy.proxy_cameras);
+    ``nice``: how far below the parent the process runs (the window and the field render it
+    waits for come first)."""
+
+    snapshot_every_s: float = 10.0
+    metrics_every_s: float = 0.2
+    proxy_every_s: float = 30.0
+    proxy_views: int = 12
+    nice: int = 10
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            ok = isinstance(value, int) if f.type == "int" else isinstance(value, int | float)
+            if isinstance(value, bool) or not ok:
+                raise ValueError(f"ProcessSettings.{f.name} must be {'an integer' if f.type == 'int' else 'a number'}, "
+                                 f"got {value!r}")
+        if self.proxy_views < 1:
+            raise ValueError(f"ProcessSettings.proxy_views must be at least 1, got {self.proxy_views}")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> ProcessSettings:
+        """Parse and check (ValueError for anything that is not these settings)."""
+        doc = json.loads(text)
+        names = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(doc, dict) or not set(doc) <= names:
+            raise ValueError(f"not ProcessSettings: {text[:80]!r}")
+        return cls(**doc)
 
 
 def parse_event(line: str) -> dict[str, Any]:
@@ -94,19 +135,15 @@ class TrainProcess(ChildProcess):
     """The parent's handle on one training process (io.child_process.ChildProcess)."""
 
     @classmethod
-    def start(cls, project: Path, config_json: str, log_path: Path, snapshot_every_s: float = 10.0,
-              metrics_every_s: float = 0.2, nice: int = 10, proxy_every_s: float = 30.0,
-              proxy_views: int = 12) -> TrainProcess:
+    def start(cls, project: Path, config_json: str, log_path: Path,
+              settings: ProcessSettings = ProcessSettings()) -> TrainProcess:
         """Start ``python -m cloudstudio.nerf.train_process`` on ``project`` with that TrainConfig
-        JSON (resuming PROJECT/model when it holds a checkpoint); its stderr goes to
-        ``log_path`` (appended). ``nice``: how far below the editor the process runs (the
-        window and the field render it waits for come first). ``proxy_every_s`` < 0: no proxies."""
+        JSON (resuming PROJECT/model when it holds a checkpoint) and ``settings``; its stderr goes
+        to ``log_path`` (appended)."""
         import tempfile
         with tempfile.NamedTemporaryFile("w", suffix=".json", prefix="cloudstudio-train-", delete=False) as f:
             f.write(config_json)
-        args = [str(project), "--config", f.name, "--snapshot-every", str(snapshot_every_s),
-                "--metrics-every", str(metrics_every_s), "--nice", str(nice),
-                "--proxy-every", str(proxy_every_s), "--proxy-views", str(proxy_views)]
+        args = [str(project), "--config", f.name, "--settings", settings.to_json()]
         return super().start("cloudstudio.nerf.train_process", args, log_path, cleanup=[Path(f.name)])
 
     def send(self, command: str) -> bool:
@@ -176,17 +213,15 @@ def child_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cloudstudio.nerf.train_process")
     parser.add_argument("project")
     parser.add_argument("--config", required=True, help="TrainConfig JSON file")
-    parser.add_argument("--snapshot-every", type=float, default=10.0)
-    parser.add_argument("--metrics-every", type=float, default=0.2)
-    parser.add_argument("--nice", type=int, default=0, help="lower this process's priority by N first")
-    parser.add_argument("--proxy-every", type=float, default=-1.0, help="seconds between proxies (< 0: none)")
-    parser.add_argument("--proxy-views", type=int, default=12)
+    parser.add_argument("--settings", type=ProcessSettings.from_json, default=ProcessSettings(),
+                        help="ProcessSettings JSON (default: its defaults)")
     args = parser.parse_args(argv)
-    if args.nice > 0 and hasattr(os, "nice"):
-        os.nice(args.nice)  # before torch starts its threads: they inherit it
+    settings: ProcessSettings = args.settings
+    if settings.nice > 0 and hasattr(os, "nice"):
+        os.nice(settings.nice)  # before torch starts its threads: they inherit it
     emit = protocol_stream()  # stray prints (Python or C) go to the log, never into the protocol
     try:
-        return _train(Path(args.project), Path(args.config), args, emit)
+        return _train(Path(args.project), Path(args.config), settings, emit)
     except BaseException as exc:  # noqa: BLE001 - every failure must reach the parent
         from cloudstudio.nerf.trainer import TrainingDiverged
         if isinstance(exc, TrainingDiverged):
@@ -197,11 +232,11 @@ def child_main(argv: list[str] | None = None) -> int:
         return 1
 
 
-def _train(project: Path, config_file: Path, args, emit: Emitter) -> int:
+def _train(project: Path, config_file: Path, settings: ProcessSettings, emit: Emitter) -> int:
     import signal
 
-    from cloudstudio.nerf.cli_commands import build_trainer, train_stage
     from cloudstudio.nerf.trainer import TrainConfig, TrainControl
+    from cloudstudio.nerf.training import build_trainer, run_record, train_stage
 
     control = TrainControl()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -222,7 +257,7 @@ def _train(project: Path, config_file: Path, args, emit: Emitter) -> int:
             buffer.clear()
         clock["metrics"] = time.monotonic()
 
-    proxy = _ProxyBaker(project, args.proxy_every, args.proxy_views, emit)
+    proxy = _ProxyBaker(project, settings.proxy_every_s, settings.proxy_views, emit)
 
     def snapshot(final: bool = False) -> None:
         emit("snapshot", path=str(_write_snapshot(trainer, snapshot_path)), step=trainer.step_count)
@@ -232,16 +267,14 @@ def _train(project: Path, config_file: Path, args, emit: Emitter) -> int:
     def on_progress(p) -> None:
         buffer.append([p.step, _finite(p.loss), _finite(p.psnr), _finite(p.eval_psnr)])
         now = time.monotonic()
-        if now - clock["metrics"] >= args.metrics_every:
+        if now - clock["metrics"] >= settings.metrics_every_s:
             flush(p.total_steps)
-        if now - clock["snapshot"] >= args.snapshot_every:
+        if now - clock["snapshot"] >= settings.snapshot_every_s:
             snapshot()
 
     with train_stage(project, trainer, cfg, resumed, "train (editor process)") as record:
         summary = trainer.run(on_progress)
-        record.update(reason=summary.reason.value, steps=summary.steps,
-                      train_seconds=round(summary.seconds, 1), eval_psnr=_finite(summary.eval_psnr),
-                      preset=cfg.preset, editor=True)
+        record.update(run_record(trainer, summary), eval_psnr=_finite(summary.eval_psnr), editor=True)
     flush(cfg.total_steps)
     snapshot(final=True)
     emit("done", record={k: v for k, v in dict(record).items() if isinstance(v, str | int | float | bool | None)})

@@ -13,30 +13,65 @@ Protocol (JSON lines on stdout, see io.child_process):
   ``{"event": "error", "user": bool, "what": str, "fix": str, "detail": str}``.
 Commands on stdin: ``cancel``. The labels are written only once complete (atomic), so a cancel
 or a crash leaves the previous labels as they were.
+Arguments: the project folder and ``--settings``, a ``LabelSettings`` JSON object (its defaults
+are the editor's). The stage itself is segmentation.labelling, as for `cloudstudio segment`.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 from cloudstudio.io.child_process import ChildProcess, error_fields, protocol_stream, start_command_reader
+from cloudstudio.segmentation.labelling import KINDS
 
 EVENTS = ("progress", "kind", "done", "cancelled", "error")
 
 
-def start(project: Path, log_path: Path, scale: float | None = None, max_views: int | None = None,
-          nice: int = 5, kind: str = "auto") -> ChildProcess:
-    """Start labelling ``project`` (the segmentation's default views and scale for its kind unless given)."""
-    args = [str(project), "--nice", str(nice), "--kind", kind]
-    if scale is not None:
-        args += ["--scale", str(scale)]
-    if max_views is not None:
-        args += ["--max-views", str(max_views)]
+@dataclass(frozen=True)
+class LabelSettings:
+    """What the labelling process does and at what priority (sent to it as JSON); the only place
+    these defaults live. ``kind``: one of labelling.KINDS; ``scale`` / ``max_views`` None: the
+    views and render scale measured for that kind (segmentation.labelling); ``nice``: how far
+    below the parent the process runs."""
+
+    kind: str = "auto"
+    scale: float | None = None
+    max_views: int | None = None
+    nice: int = 5
+
+    def __post_init__(self) -> None:
+        def integer(v) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        if self.kind not in KINDS:
+            raise ValueError(f"LabelSettings.kind must be one of {KINDS}, got {self.kind!r}")
+        if self.scale is not None and not ((integer(self.scale) or isinstance(self.scale, float)) and self.scale > 0):
+            raise ValueError(f"LabelSettings.scale must be a positive number or None, got {self.scale!r}")
+        if not (self.max_views is None or integer(self.max_views)) or not integer(self.nice):
+            raise ValueError(f"LabelSettings.max_views (or None) and nice must be integers, got {self}")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> LabelSettings:
+        """Parse and check (ValueError for anything that is not these settings)."""
+        doc = json.loads(text)
+        if not isinstance(doc, dict) or not set(doc) <= {f.name for f in dataclasses.fields(cls)}:
+            raise ValueError(f"not LabelSettings: {text[:80]!r}")
+        return cls(**doc)
+
+
+def start(project: Path, log_path: Path, settings: LabelSettings = LabelSettings()) -> ChildProcess:
+    """Start labelling ``project`` with ``settings``."""
+    args = [str(project), "--settings", settings.to_json()]
     return ChildProcess.start("cloudstudio.segmentation.label_process", args, log_path)
 
 
@@ -51,23 +86,22 @@ def parse_event(line: str) -> dict:
 def child_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cloudstudio.segmentation.label_process")
     parser.add_argument("project")
-    parser.add_argument("--kind", choices=("auto", "room", "object"), default="auto")
-    parser.add_argument("--scale", type=float, default=None)
-    parser.add_argument("--max-views", type=int, default=None)
-    parser.add_argument("--nice", type=int, default=0)
+    parser.add_argument("--settings", type=LabelSettings.from_json, default=LabelSettings(),
+                        help="LabelSettings JSON (default: its defaults)")
     args = parser.parse_args(argv)
-    if args.nice > 0 and hasattr(os, "nice"):
-        os.nice(args.nice)
+    settings: LabelSettings = args.settings
+    if settings.nice > 0 and hasattr(os, "nice"):
+        os.nice(settings.nice)
     emit = protocol_stream()
     cancel = threading.Event()
     start_command_reader(lambda cmd: cancel.set() if cmd in ("cancel", "eof") else None)
     try:
-        from cloudstudio.segmentation.cli_commands import make_source, require_model, resolve_kind, run_segment
+        from cloudstudio.segmentation.labelling import make_source, require_model, resolve_kind, run_segment
         project = Path(args.project)
         require_model(project)
-        kind, reason = resolve_kind(args.kind, project)
+        kind, reason = resolve_kind(settings.kind, project)
         emit("kind", kind=kind, reason=reason or f"--kind {kind}")
-        src = make_source(project, kind, scale=args.scale, max_views=args.max_views, cancel=cancel,
+        src = make_source(project, kind, scale=settings.scale, max_views=settings.max_views, cancel=cancel,
                           on_view=lambda k, n: emit("progress", done=k, total=n))
         scene, _times = run_segment(src, kind)
         if cancel.is_set():

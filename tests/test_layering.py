@@ -3,8 +3,9 @@
 io <- nerf <- segmentation <- editor: a package may import only those to its left; nothing but
 editor (and the CLI / bench, which sit on top) imports editor; the product (io, nerf,
 segmentation, editor, cli.py) imports neither bench nor tests, so the installed package does not
-need its benchmarks or test gear; only editor/ui imports Open3D's GUI; `cloudstudio --help` must
-not import heavy libraries. Relative imports (``from .codec import Pose``) are resolved first.
+need its benchmarks or test gear (the one exception: cli.py lets bench/cli.py register the
+`bench` subcommands when it builds the parser, and goes without them when bench is absent); only
+editor/ui imports Open3D's GUI; `cloudstudio --help` must not import heavy libraries. Relative imports (``from .codec import Pose``) are resolved first.
 """
 
 from __future__ import annotations
@@ -67,11 +68,9 @@ def test_dependency_direction() -> None:
 
 PRODUCT = ("io", "nerf", "segmentation", "editor", "cli.py", "__init__.py")
 NOT_PRODUCT = ("cloudstudio.bench", "cloudstudio.tests", "tests")
-# Imports of bench from the product that issue 17 removes (the bench subcommands are to be
-# registered from bench/ itself). Each entry must still be a real violation (checked below), so
-# the list can only shrink; when it is empty, delete it.
-PENDING_BENCH_IMPORTS = {"cli.py", "editor/ui/cli_commands.py",
-                         "editor/session/cli_commands.py"}
+# The one way in from the product to bench: cli.py's build_parser lets bench/cli.py register the
+# `bench` subcommands (and goes without them when bench is not installed). Nothing else.
+BENCH_REGISTRATION = ("cli.py", "cloudstudio.bench.cli")
 
 
 def _product_sources() -> list[Path]:
@@ -83,18 +82,21 @@ def _is_not_product(name: str) -> bool:
 
 
 def test_product_imports_neither_bench_nor_tests() -> None:
-    bad, pending = [], set()
+    bad, registration = [], []
     for path in _product_sources():
         rel = path.relative_to(ROOT).as_posix()
         for name, line in _imports(path):
             if _is_not_product(name):
-                if rel in PENDING_BENCH_IMPORTS and name.startswith("cloudstudio.bench"):
-                    pending.add(rel)
+                if (rel, name) == BENCH_REGISTRATION or (rel == BENCH_REGISTRATION[0] and name.startswith(
+                        BENCH_REGISTRATION[1] + ".")):
+                    registration.append(line)
                 else:
                     bad.append(f"{rel}:{line} imports {name}")
     assert not bad, "the product imports bench or tests:\n" + "\n".join(bad)
-    stale = PENDING_BENCH_IMPORTS - pending
-    assert not stale, f"no longer import bench, drop them from PENDING_BENCH_IMPORTS: {sorted(stale)}"
+    assert registration, f"{BENCH_REGISTRATION[0]} no longer registers bench: update BENCH_REGISTRATION"
+    tree = ast.parse((ROOT / BENCH_REGISTRATION[0]).read_text(encoding="utf-8"))
+    top = {n.lineno for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)}
+    assert not top & set(registration), "cli.py must import bench inside a function, not at import time"
 
 
 def test_gui_only_in_editor_ui() -> None:

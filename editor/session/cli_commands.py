@@ -1,7 +1,8 @@
-"""`cloudstudio host`, `cloudstudio join` and `cloudstudio bench session` (argparse wiring).
+"""`cloudstudio host` and `cloudstudio join` (argparse wiring; `cloudstudio bench session` is
+registered by bench/cli.py).
 
-cli.py calls ``add_parsers(sub)`` with its top-level subparsers and ``add_bench_parser(bsub)``
-with the `bench` suite subparsers. Import-light: aiortc and Twisted load only when a command runs.
+cli.py calls ``add_parsers(sub)`` with its top-level subparsers. Import-light: aiortc and
+Twisted load only when a command runs.
 
 Network defaults: the mailbox is magic-wormhole's public one and ICE uses the public STUN server
 below, unless --mailbox / --ice (repeatable; "none" for host candidates only) say otherwise;
@@ -185,21 +186,3 @@ def add_parsers(sub) -> None:
     p.add_argument("--name", default="viewer", help="the name others see (default viewer)")
     _net_options(p)
     p.set_defaults(func=cmd_join)
-
-
-def cmd_bench_session(args: argparse.Namespace) -> int:
-    from cloudstudio.bench.session import main
-    return main(args)
-
-
-def add_bench_parser(bsub) -> None:
-    """Add `session` to cli.py's `bench` suite subparsers."""
-    b = bsub.add_parser("session", help="session join time, pose latency, scene rate, rejoin")
-    b.add_argument("--viewers", type=int, default=3, help="number of viewers (default 3)")
-    b.add_argument("--nat", choices=("cone", "symmetric"),
-                   help="through the NAT lab built in network namespaces (needs root, iptables, coturn)")
-    b.add_argument("--json", help="write the figures to this JSON file")
-    b.add_argument("--seconds", type=float, default=10.0,
-                   help="pose streaming time measured (default 10)")
-    b.add_argument("--scene-mb", type=float, default=8.0, help="scene package size (default 8)")
-    b.set_defaults(func=cmd_bench_session)

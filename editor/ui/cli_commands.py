@@ -1,7 +1,8 @@
-"""`cloudstudio edit` (the editor window) and `cloudstudio bench editor` (its measurements).
+"""`cloudstudio edit`: the editor window (its measurements, `cloudstudio bench editor`, are
+registered by bench/cli.py).
 
 Import-light: Open3D and torch load only when a command runs, so `cloudstudio --help` stays
-instant. ``add_parsers(sub)`` adds `edit`; ``add_bench_parser(bsub)`` adds the `editor` suite.
+instant. ``add_parsers(sub)`` adds `edit`.
 """
 
 from __future__ import annotations
@@ -33,32 +34,11 @@ def cmd_edit(args: argparse.Namespace) -> int:
                       args.field_size)
 
 
-def add_bench_parser(bsub) -> None:
-    b = bsub.add_parser("editor", help="editor: main-loop stalls, proxy redraw rate, rest-to-field time, memory")
-    b.add_argument("project", help="project folder to open (e.g. the demo project)")
-    b.add_argument("--json", default="bench/results/editor.json", help="write the figures here")
-    b.add_argument("--train-seconds", type=float, default=60.0, help="how long to train while measuring")
-    b.add_argument("--screenshots", default="bench/results",
-                   help="folder for editor-en.png / editor-es.png")
-    b.add_argument("--field-size", type=int, default=320, help="longest side of the full field render")
-    b.add_argument("--work", default=None, help="copy the project here first (default: a temp folder)")
-    b.add_argument("--stall-traces", default=None, metavar="FILE",
-                   help="write every thread's stack here whenever the main loop stalls > 100 ms")
-    b.set_defaults(func=cmd_bench_editor)
-
-
-def cmd_bench_editor(args: argparse.Namespace) -> int:
-    from cloudstudio.bench.editor import main
-    return main(args)
-
-
 def main(argv=None) -> int:
     """`python -m cloudstudio.editor.ui.cli_commands edit ...` (the same as `cloudstudio edit`)."""
     parser = argparse.ArgumentParser(prog="cloudstudio")
     sub = parser.add_subparsers(dest="command", required=True)
     add_parsers(sub)
-    bench = sub.add_parser("bench").add_subparsers(dest="suite", required=True)
-    add_bench_parser(bench)
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -89,7 +89,7 @@ class ExportPanel:
         elif what == "mesh":
             self._need_field()
             suffix = MESH_FORMATS[self.mesh_format.selected_index]
-            job = exporting.export_mesh_job(self.snapshot, cams, path or self._path("mesh", suffix))
+            job = exporting.export_mesh_job(self.snapshot, cams, path or self._path("mesh", suffix), app.project)
             return app.start_job("stage.export", job, self._saved)
         elif what == "mp4" and self.video_path.selected_index == 1:
             self._need_field()

@@ -1,8 +1,10 @@
 """Export actions of the editor (GUI-free, so they are tested without a display).
 
 - ``export_point_cloud(path, points, colors)``: binary PLY (io.ply) of the current proxy.
-- ``export_mesh_job(tm, cameras, path)``: a job baking a mesh from the field (nerf.bake.bake_mesh)
-  and writing it with trimesh; the format follows the suffix (.obj, .ply, .glb).
+- ``export_mesh_job(tm, cameras, path, project)``: a job baking a mesh from the field
+  (nerf.bake.bake_mesh) and writing it as `cloudstudio export` does (nerf.export.write_baked: a
+  GLB stands upright, the file is read back and checked, an empty mesh is an error); the
+  format follows the suffix (.obj, .ply, .glb).
 - ``flythrough_job(tm, cameras, path, ...)``: a job rendering the field along the capture path
   (cameras in capture order, ``frames_per_camera`` frames blended between neighbours' poses) and
   writing an MP4 with OpenCV's mp4v codec, with progress per frame and Cancel;
@@ -47,24 +49,24 @@ def export_point_cloud(path: Path, points: np.ndarray, colors: np.ndarray) -> Pa
     return path
 
 
-def export_mesh_job(tm, cameras: Sequence, path: Path, scale: float = 0.25) -> Callable:
+def export_mesh_job(tm, cameras: Sequence, path: Path, project: Path | None = None,
+                    scale: float = 0.25) -> Callable:
+    """Job baking the field's mesh from ``cameras`` at ``scale`` and writing it to ``path``
+    through nerf.export.write_baked (the CLI's writer; ``project``'s up vector for a GLB)."""
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"'{path.name}' is not a mesh format cloudstudio writes.",
                          f"Use one of: {', '.join(MESH_SUFFIXES)}.")
 
     def job(ctx):
-        import trimesh
         from cloudstudio.nerf.bake import bake_mesh
+        from cloudstudio.nerf.export import scene_up, write_baked
         mesh = bake_mesh(tm, list(cameras), scale=scale, cancel=ctx.cancel_token,
                          progress=lambda d, t: ctx.progress(d, t))
         if mesh is None:
             from cloudstudio.editor.jobs import Cancelled
             raise Cancelled()
-        colours = np.clip(np.round(np.asarray(mesh.vertex_colors) * 255), 0, 255).astype(np.uint8)
-        tri = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colours, process=False)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, tri.export(file_type=path.suffix.lower()[1:]))
-        return path
+        up = scene_up(project) if project is not None else None
+        return write_baked(mesh, "mesh", path.suffix.lower()[1:], path, up=up)
     return job
 
 

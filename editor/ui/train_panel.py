@@ -2,7 +2,8 @@
 
 Training runs in its own process, driven by a JobRunner worker (editor.ui.training.train_job);
 metrics, model snapshots and proxy clouds arrive through the bridge. Each snapshot goes to the
-viewport (the field re-renders); every ``proxy_every_s`` the training process bakes a proxy
+viewport (the field re-renders); every ``proxy_every_s`` of ``process``
+(nerf.train_process.ProcessSettings) the training process bakes a proxy
 (nerf.bake.bake_proxy: a cloud at 1/8 resolution over up to ``proxy_views`` capture cameras) that
 replaces the SfM points. A model opened without training gets its proxy from a bake job here
 (``refresh_proxy``). The plot is a numpy image (editor.ui.plot), redrawn at most every
@@ -17,14 +18,14 @@ import numpy as np
 from cloudstudio.editor.ui.plot import train_plot
 from cloudstudio.editor.ui.widgets import Texts, o3d_image
 from cloudstudio.nerf.config import PRESET_NAMES
+from cloudstudio.nerf.train_process import ProcessSettings
 from open3d.visualization import gui
 
 PLOT_W, PLOT_H = 300, 120
 
 
 class TrainPanel:
-    proxy_every_s = 30.0
-    proxy_views = 12
+    process = ProcessSettings()  # how the training process reports; its proxy settings serve the bakes here too
     plot_every_s = 0.25
     min_proxy_points = 500
 
@@ -67,8 +68,11 @@ class TrainPanel:
         self.app.state.preset = PRESET_NAMES[index]
 
     def start(self, max_steps: int | None = None, minutes: float | None = None, fresh: bool = False,
-              snapshot_every_s: float = 10.0, early_stop: bool = True, on_finished=None):
-        """Start (or resume from the last checkpoint) training the open project."""
+              snapshot_every_s: float | None = None, early_stop: bool = True, on_finished=None):
+        """Start (or resume from the last checkpoint) training the open project (``snapshot_every_s``
+        None: ``self.process``'s)."""
+        import dataclasses
+
         from cloudstudio.editor.ui.training import TrainSettings, train_job
         app = self.app
         if app.project is None:
@@ -77,9 +81,10 @@ class TrainPanel:
         if self.handle is not None and self.app.state.job(self.handle.job_id) is not None \
                 and self.app.state.job(self.handle.job_id).active:
             return self.handle
+        process = self.process if snapshot_every_s is None else \
+            dataclasses.replace(self.process, snapshot_every_s=snapshot_every_s)
         settings = TrainSettings(preset=app.state.preset, max_steps=max_steps, minutes=minutes, fresh=fresh,
-                                 snapshot_every_s=snapshot_every_s, early_stop=early_stop,
-                                 proxy_every_s=self.proxy_every_s, proxy_views=self.proxy_views)
+                                 early_stop=early_stop, process=process)
         self.samples = []
         job = train_job(app.project, settings, app.bridge, self.add_samples,
                         lambda tm: app.set_snapshot(tm, bake_proxy=False), self.show_proxy)
@@ -158,13 +163,13 @@ class TrainPanel:
 
     def refresh_proxy(self, tm) -> None:
         """Bake a new proxy from snapshot `tm` unless one is baking or the last is recent."""
-        if self._baking or time.monotonic() - self._proxy_t < self.proxy_every_s:
+        if self._baking or time.monotonic() - self._proxy_t < self.process.proxy_every_s:
             return
         if self._saved_proxy(tm):
             return
         from cloudstudio.nerf.proxy import bake_proxy, proxy_cameras
         cams = list(self.app.view.cameras)
-        cams = proxy_cameras(cams, self.proxy_views)
+        cams = proxy_cameras(cams, self.process.proxy_views)
         if not cams:
             return
         self._baking, self._proxy_t = True, time.monotonic()

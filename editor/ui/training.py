@@ -6,7 +6,8 @@
 ``fresh``; in-process training held the GIL the window needs, see that module), reads its events
 and reports:
 - ``ctx.progress(step, total)``: the progress bar and ETA of the jobs row;
-- ``on_metrics(list[Sample])`` through the bridge, every ``metrics_every_s`` (the plot);
+- ``on_metrics(list[Sample])`` through the bridge, every ``metrics_every_s`` of
+  ``settings.process`` (nerf.train_process.ProcessSettings; the plot);
 - ``on_snapshot(TrainedModel)`` through the bridge every ``snapshot_every_s`` and at the end:
   the weights the viewport renders from while training goes on (loaded from the process's
   snapshot file on this worker thread);
@@ -26,29 +27,29 @@ Thread affinity: the returned functions run on a JobRunner worker; the callbacks
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from cloudstudio.editor.jobs import Bridge, Cancelled, JobContext
+from cloudstudio.nerf.train_process import ProcessSettings
+from cloudstudio.nerf.training import CPU_PRESET
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class TrainSettings:
-    preset: str = "cpu-fast"
+    preset: str = CPU_PRESET
     max_steps: int | None = None   # total steps (None: the preset's)
     minutes: float | None = None   # total training-time budget (None: none, even if the saved run had one)
     fresh: bool = False            # discard an existing model
     device: str = "auto"
-    snapshot_every_s: float = 10.0
-    metrics_every_s: float = 0.2
-    proxy_every_s: float = 30.0    # the training process bakes the viewport's proxy this often (< 0: never)
-    proxy_views: int = 12
     early_stop: bool = True
+    process: ProcessSettings = field(default_factory=ProcessSettings)  # how the process reports
 
 
 @dataclass(frozen=True)
@@ -62,15 +63,9 @@ class Sample:
 
 
 def _config(project: Path, settings: TrainSettings):
-    from cloudstudio.nerf import checkpoint as ckpt
-    from cloudstudio.nerf.trainer import TrainConfig
-    model_dir = project / "model"
-    if not settings.fresh and ckpt.has_checkpoint(model_dir) and (model_dir / ckpt.CONFIG_NAME).is_file():
-        # a resumed run keeps the preset it was started with (as `cloudstudio train` does)
-        cfg = TrainConfig.from_json((model_dir / ckpt.CONFIG_NAME).read_text(encoding="utf-8"),
-                                    str(model_dir / ckpt.CONFIG_NAME))
-    else:
-        cfg = TrainConfig.for_preset(settings.preset)
+    from cloudstudio.nerf.training import resume_or_preset
+    # a resumed run keeps the preset it was started with (as `cloudstudio train` does)
+    cfg, _saved = resume_or_preset(project / "model", settings.preset)
     cfg.device = settings.device
     cfg.early_stop = settings.early_stop
     if settings.max_steps is not None:
@@ -96,19 +91,16 @@ def train_job(project: Path, settings: TrainSettings, bridge: Bridge,
     project = Path(project)
 
     def job(ctx: JobContext) -> dict:
-        import shutil
-
         from cloudstudio.io.errors import UserError
         from cloudstudio.nerf.render_api import TrainedModel
         from cloudstudio.nerf.train_process import TrainProcess, load_proxy
+        from cloudstudio.nerf.training import discard_model
         ctx.progress(0, None, "")
-        if settings.fresh and (project / "model").exists():
-            shutil.rmtree(project / "model")
+        if settings.fresh:
+            discard_model(project)
         cfg = _config(project, settings)
-        proc = TrainProcess.start(project, cfg.to_json(), project / "logs" / "train-process.log",
-                                  settings.snapshot_every_s, settings.metrics_every_s,
-                                  proxy_every_s=settings.proxy_every_s if on_proxy else -1.0,
-                                  proxy_views=settings.proxy_views)
+        process = settings.process if on_proxy else dataclasses.replace(settings.process, proxy_every_s=-1.0)
+        proc = TrainProcess.start(project, cfg.to_json(), project / "logs" / "train-process.log", process)
         cancelled, outcome = False, None
         try:
             for ev in proc.events():
@@ -155,15 +147,17 @@ def train_job(project: Path, settings: TrainSettings, bridge: Bridge,
     return job
 
 
-def ingest_job(source: Path, out: Path, max_frames: int = 150) -> Callable[[JobContext], Any]:
-    """A JobRunner job that ingests a video or photo folder into the new project `out`."""
+def ingest_job(source: Path, out: Path, max_frames: int | None = None) -> Callable[[JobContext], Any]:
+    """A JobRunner job that ingests a video or photo folder into the new project `out`
+    (``max_frames`` None: io.capture.CaptureConfig's keyframe budget)."""
 
     def job(ctx: JobContext):
         from cloudstudio.io.capture import CaptureConfig
         from cloudstudio.io.ingest import ingest
         ctx.progress(0, None, "stage.extract")
+        capture = CaptureConfig() if max_frames is None else CaptureConfig(max_frames=max_frames)
         # messages are locale keys (the jobs row translates them): frames, then cameras
-        return ingest(Path(source), Path(out), capture_config=CaptureConfig(max_frames=max_frames),
+        return ingest(Path(source), Path(out), capture_config=capture,
                       progress=lambda stage, done, total: ctx.progress(
                           done, total, "stage.extract" if stage.startswith("capture") else "stage.sfm"),
                       cancel=ctx.cancel_token)
@@ -184,7 +178,8 @@ def label_job(project: Path, kind: str = "auto") -> Callable[[JobContext], Path]
         from cloudstudio.io.errors import UserError
         from cloudstudio.segmentation import label_process
         ctx.progress(0, None, "stage.label")
-        proc = label_process.start(project, project / "logs" / "label-process.log", kind=kind)
+        proc = label_process.start(project, project / "logs" / "label-process.log",
+                                   label_process.LabelSettings(kind=kind))
         outcome = None
         try:
             for line in proc.lines():

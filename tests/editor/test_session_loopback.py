@@ -223,12 +223,13 @@ def test_signal_decoding_rejects_junk() -> None:
 
 def test_bench_session_writes_the_keys(tmp_path: Path) -> None:
     import argparse
-    from cloudstudio.editor.session.cli_commands import add_bench_parser, add_parsers
+    from cloudstudio.bench.cli import add_session_parser
+    from cloudstudio.editor.session.cli_commands import add_parsers
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
     add_parsers(sub)
     bsub = sub.add_parser("bench").add_subparsers(dest="suite", required=True)
-    add_bench_parser(bsub)
+    add_session_parser(bsub)
     out = tmp_path / "s.json"
     args = parser.parse_args(["bench", "session", "--viewers", "2", "--seconds", "1",
                               "--scene-mb", "0.5", "--json", str(out)])

@@ -92,7 +92,7 @@ def test_from_json_rejects_unknown_keys_and_bad_json() -> None:
 
 def test_train_defaults_to_cpu_fast_on_a_cpu_and_nerfacto_with_cuda() -> None:
     import torch
-    from cloudstudio.nerf.cli_commands import default_preset
+    from cloudstudio.nerf.training import default_preset
     assert default_preset("cpu") == "cpu-fast"
     assert default_preset("auto") == ("nerfacto" if torch.cuda.is_available() else "cpu-fast")
     c = preset("cpu-fast")  # the measured choice (config docstring): only the needs-based switches

@@ -153,7 +153,7 @@ def test_cli_train_resumes_a_project_records_the_stage_and_refuses_another_prese
 
     from cloudstudio.io.errors import InputError, ProjectError
     from cloudstudio.io.importer import import_dataset
-    from cloudstudio.nerf.cli_commands import build_trainer
+    from cloudstudio.nerf.training import build_trainer
     root, _scene, _t = trained
     proj = import_dataset(root / "transforms.json", tmp_path / "p")
     build_trainer(proj, tiny_config(max_steps=3)).run()  # a tiny model, as if a run had been killed

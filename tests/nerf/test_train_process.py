@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from cloudstudio.nerf.train_process import ProtocolError, TrainProcess, load_proxy, parse_event
+from cloudstudio.nerf.train_process import ProcessSettings, ProtocolError, TrainProcess, load_proxy, parse_event
 
 
 def test_parse_event_accepts_the_protocol_and_rejects_anything_else() -> None:
@@ -35,6 +35,18 @@ def test_send_rejects_unknown_commands(tmp_path: Path) -> None:
     assert tp.send("pause") is False  # gone: no exception
 
 
+def test_process_settings_travel_as_json_and_bad_ones_are_refused() -> None:
+    s = ProcessSettings(snapshot_every_s=0.5, metrics_every_s=0, proxy_every_s=-1.0, proxy_views=3, nice=0)
+    assert ProcessSettings.from_json(s.to_json()) == s
+    assert ProcessSettings.from_json("{}") == ProcessSettings()  # the defaults live in the dataclass only
+    assert json.loads(ProcessSettings().to_json()) == {"snapshot_every_s": 10.0, "metrics_every_s": 0.2,
+                                                        "proxy_every_s": 30.0, "proxy_views": 12, "nice": 10}
+    for bad in ('{"snapshot_every": 1}', "[]", '{"proxy_views": 2.5}', '{"nice": true}', '{"metrics_every_s": "1"}',
+                '{"proxy_views": 0}'):
+        with pytest.raises(ValueError):
+            ProcessSettings.from_json(bad)
+
+
 def _config_json(steps: int) -> str:
     from cloudstudio.nerf.trainer import TrainConfig
     cfg = TrainConfig.for_preset("cpu-fast")
@@ -57,8 +69,8 @@ def test_the_process_trains_snapshots_and_saves_when_its_parent_goes(tmp_path: P
     from cloudstudio.nerf.render_api import TrainedModel
     scene = tmp_path / "room"
     write_scene(scene, "room-living-3", n_views=6, width=48, height=36)
-    tp = TrainProcess.start(scene, _config_json(10_000), tmp_path / "log.txt", snapshot_every_s=0.0,
-                            metrics_every_s=0.0, proxy_every_s=1e9, proxy_views=3)
+    tp = TrainProcess.start(scene, _config_json(10_000), tmp_path / "log.txt",
+                            ProcessSettings(snapshot_every_s=0.0, metrics_every_s=0.0, proxy_every_s=1e9, proxy_views=3))
     seen, steps = [], []
     for ev in tp.events():
         seen.append(ev["event"])

@@ -68,7 +68,7 @@ def test_briefly_trained_field_segments_without_crashing(tmp_path) -> None:
     """8 training steps: depth is mostly noise, yet segmenting gives finite labels that save."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from cloudstudio.io.synthetic import write_scene
-    from cloudstudio.nerf.cli_commands import build_trainer
+    from cloudstudio.nerf.training import build_trainer
     from cloudstudio.segmentation.pipeline import segment
     from cloudstudio.segmentation.scene import PanopticScene
     from helpers.training import tiny_config

@@ -1,4 +1,4 @@
-"""`cloudstudio edit` / `bench editor` parsers: arguments, and no heavy import at parse time."""
+"""`cloudstudio edit` / `bench editor` (bench/cli.py) parsers: arguments, and no heavy import at parse time."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import subprocess
 import sys
 
 from cloudstudio.editor.ui.app import screenshot_script
-from cloudstudio.editor.ui.cli_commands import add_bench_parser, add_parsers, cmd_edit
+from cloudstudio.bench.cli import add_editor_parser
+from cloudstudio.editor.ui.cli_commands import add_parsers, cmd_edit
 from cloudstudio.editor.ui.script import parse_script
 
 
@@ -21,13 +22,14 @@ def test_edit_arguments() -> None:
 
 def test_parsers_import_nothing_heavy() -> None:
     code = ("import sys, argparse; from cloudstudio.editor.ui import cli_commands as c; "
+            "from cloudstudio.bench import cli as b; "
             "p = argparse.ArgumentParser(); s = p.add_subparsers(); c.add_parsers(s); "
-            "c.add_bench_parser(s.add_parser('bench').add_subparsers()); "
+            "b.add_editor_parser(s.add_parser('bench').add_subparsers()); "
             "print(','.join(m for m in ('torch', 'open3d', 'cv2', 'pycolmap') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
     parser = argparse.ArgumentParser()
-    add_bench_parser(parser.add_subparsers(dest="suite"))
+    add_editor_parser(parser.add_subparsers(dest="suite"))
     assert parser.parse_args(["editor", "proj"]).train_seconds == 60.0
 
 

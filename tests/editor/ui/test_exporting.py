@@ -1,4 +1,5 @@
-"""Exports without a GUI: PLY round trip, the fly-through path, an MP4 that decodes."""
+"""Exports without a GUI: PLY round trip, the fly-through path, an MP4 that decodes, and the
+mesh export writing the very bytes `cloudstudio export` writes."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cloudstudio.editor.jobs import JobFinished, JobRunner, QueueBridge
+from cloudstudio.editor.jobs import JobFailed, JobFinished, JobRunner, QueueBridge
 from cloudstudio.editor.ui import exporting
 from cloudstudio.io.cameras import Intrinsics
 from cloudstudio.io.errors import InputError
@@ -72,3 +73,55 @@ def test_flythrough_writes_a_decodable_mp4(tmp_path: Path, monkeypatch) -> None:
     assert len(frames) == 7
     np.testing.assert_allclose(frames, [255 * (0.2 + x / 20) for x in range(7)], atol=4)
     assert not list(tmp_path.glob(".*part*"))
+
+
+def _baked_box():
+    """A coloured box as nerf.bake would hand it over (colours in [0, 1])."""
+    import trimesh
+    from cloudstudio.nerf.bake import BakedMesh
+    box = trimesh.creation.box(extents=(0.4, 0.3, 0.2))
+    colours = np.linspace(0.0, 1.0, len(box.vertices) * 3).reshape(-1, 3)
+    return BakedMesh(np.asarray(box.vertices), np.asarray(box.faces), colours, watertight=True, voxel=0.01)
+
+
+def _editor_export(tm, cams, path: Path, project: Path):
+    bridge, events = QueueBridge(), []
+    runner = JobRunner(bridge, events.append)
+    runner.start("mesh", exporting.export_mesh_job(tm, cams, path, project))
+    bridge.run_until(lambda: events and isinstance(events[-1], JobFinished | JobFailed), 30)
+    return events[-1]
+
+
+@pytest.mark.parametrize("fmt", ["glb", "ply", "obj"])
+def test_editor_mesh_export_writes_the_bytes_the_cli_writes(tmp_path: Path, monkeypatch, fmt) -> None:
+    """The same baked mesh through `cloudstudio export` and through the editor's Export mesh
+    button: the same writer (nerf.export.write_baked), so byte for byte the same file; a GLB
+    carries the scene's up axis (here a tilted one) in its node transform."""
+    from cloudstudio import cli
+    from cloudstudio.io.export import mesh_bytes
+    from cloudstudio.nerf import bake, export
+    project = tmp_path / "project"
+    project.mkdir()
+    baked = _baked_box()
+    up = np.array([0.0, -0.6, 0.8])
+    monkeypatch.setattr(export, "scene_up", lambda p: up if Path(p) == project else None)
+    monkeypatch.setattr(export, "bake_scene", lambda *a, **k: (baked, []))
+    monkeypatch.setattr(bake, "bake_mesh", lambda *a, **k: baked)
+    by_cli, by_editor = tmp_path / f"cli.{fmt}", tmp_path / f"editor.{fmt}"
+    assert cli.main(["export", str(project), "--what", "mesh", "-o", str(by_cli), "-q"]) == 0
+    done = _editor_export(None, [], by_editor, project)
+    assert isinstance(done, JobFinished) and done.result == by_editor
+    assert by_editor.read_bytes() == by_cli.read_bytes()
+    if fmt == "glb":  # upright: not the bytes of the same mesh without the up axis
+        assert by_cli.read_bytes() != mesh_bytes(baked.vertices, baked.faces, baked.vertex_colors, "glb")
+
+
+def test_editor_mesh_export_refuses_an_empty_mesh(tmp_path: Path, monkeypatch) -> None:
+    from cloudstudio.nerf import bake, export
+    from cloudstudio.nerf.bake import BakedMesh
+    monkeypatch.setattr(export, "scene_up", lambda p: None)
+    empty = BakedMesh(np.zeros((0, 3)), np.zeros((0, 3), int), np.zeros((0, 3)), watertight=False, voxel=0.01)
+    monkeypatch.setattr(bake, "bake_mesh", lambda *a, **k: empty)
+    done = _editor_export(None, [], tmp_path / "m.ply", tmp_path)
+    assert isinstance(done, JobFailed) and "came out empty" in done.error.what
+    assert not (tmp_path / "m.ply").exists()

@@ -15,6 +15,7 @@ from cloudstudio.editor.jobs import (
     QueueBridge,
 )
 from cloudstudio.editor.ui.training import TrainSettings, train_job
+from cloudstudio.nerf.train_process import ProcessSettings
 
 pytestmark = pytest.mark.slow
 
@@ -32,8 +33,8 @@ def test_train_pause_cancel_resume(scene: Path) -> None:
     torch.set_num_threads(2)
     bridge, events, samples, snaps = QueueBridge(), [], [], []
     runner = JobRunner(bridge, events.append, min_interval_s=0.0)
-    settings = TrainSettings(preset="cpu-fast", max_steps=40, snapshot_every_s=0.0, metrics_every_s=0.0,
-                             early_stop=False, device="cpu")
+    settings = TrainSettings(preset="cpu-fast", max_steps=40, early_stop=False, device="cpu",
+                             process=ProcessSettings(snapshot_every_s=0.0, metrics_every_s=0.0))
     main = threading.get_ident()
     h = runner.start("train", train_job(scene, settings, bridge, samples.extend,
                                         lambda tm: snaps.append((tm.step, threading.get_ident() == main))))
@@ -55,8 +56,8 @@ def test_train_pause_cancel_resume(scene: Path) -> None:
     # a new job resumes from the saved checkpoint and stops at the total of 40 steps... here 2 more
     events.clear()
     samples.clear()
-    more = TrainSettings(preset="cpu-fast", max_steps=stopped + 2, snapshot_every_s=1e9,
-                         metrics_every_s=0.0, early_stop=False, device="cpu")
+    more = TrainSettings(preset="cpu-fast", max_steps=stopped + 2, early_stop=False, device="cpu",
+                         process=ProcessSettings(snapshot_every_s=1e9, metrics_every_s=0.0))
     runner.start("train", train_job(scene, more, bridge, samples.extend, lambda tm: None))
     bridge.run_until(lambda: events and isinstance(events[-1], JobFinished | JobCancelled), 240)
     assert isinstance(events[-1], JobFinished), events[-1]
