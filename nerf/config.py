@@ -304,30 +304,17 @@ def _big() -> NerfactoConfig:
 def _cpu_fast() -> NerfactoConfig:
     """nerfacto made cheap enough for a 2-core CPU, chosen by measurement on bench-room.
 
-    Sweep (bench-room 320x240, 80 train / 20 held-out views; 600 steps each, 1 torch thread, run
-    2-3 at a time with `python /tmp/nf/run.py TAG cpu-fast 600s "MOD"` (the bench's trainer and
-    evaluate_views over the first 10 held-out views), machine load 9-19 from other users, so
-    compare PSNR at equal steps and CPU ms per step, not wall time):
-
-    | variant (on the values below)                              | PSNR dB | SSIM  | CPU ms/step |
-    |------------------------------------------------------------|---------|-------|-------------|
-    | A nerfacto switches (contract, appearance + pose refine)   | 22.96   | 0.547 | 193         |
-    | F appearance / pose refinement "auto" (both off here)      | 23.75   | 0.639 | 158         |
-    | B bounds "aabb" + F                                        | 22.39   | 0.496 | 151         |
-    | E B + max_res "footprint" (499)                            | 22.49   | 0.510 | 154         |
-    | G B + max_res 256                                          | 22.80   | 0.528 | 152         |
-    | C B + occupancy grid (64^3, from step 200, every 16)       | 22.25   | 0.497 | 164         |
-    | D B + lr decay 1e-2 -> 1e-3 over the 600 steps             | 22.20   | 0.482 | 157         |
-
-    So cpu-fast takes F: appearance embedding and pose refinement only when the capture needs
-    them; the bounded (AABB) mode, the footprint resolution, the occupancy grid and a short lr
-    decay are implemented and switchable but lost on bench-room at this budget, so they stay off.
-    All variants use the fused Adam step (nerf/optim.py). The result, `cloudstudio bench nerf
-    --scene bench-room --preset cpu-fast --minutes 5` (load 2.5-4.7): 2035 steps, 29.21 dB / SSIM
-    0.881 on the 20 held-out views, 8476 rays/s, peak RSS 1.45 GB (the placeholder: ~23.8 dB).
-    With the fused eval kernels and the bf16 colour head below (bench/results/
-    nerf-bench-room-cpu-fast-5min.json, load 3.0 -> 1.5): 3620 steps, 31.07 dB / SSIM 0.922,
-    12.7 K rays/s, peak RSS 674 MB.
+    What a sweep of switches on bench-room (600 steps each, PSNR at equal steps and CPU time per
+    step; a one-off script whose figures are not kept here, since nothing shipped reruns it)
+    decided: appearance embedding and pose refinement "auto" (on only when the capture needs
+    them; both off on bench-room) won on quality and time against nerfacto's own switches
+    (contraction, appearance and pose refinement always on); the bounded (AABB) mode, the
+    footprint max resolution or max_res 256, the occupancy grid and a short lr decay (1e-2 ->
+    1e-3) are implemented and switchable but lost on bench-room at this budget, so they stay off.
+    All variants use the fused Adam step (nerf/optim.py). The preset's own figures come from
+    `cloudstudio bench nerf --scene bench-room --preset cpu-fast --minutes 5`
+    (bench/results/nerf-bench-room-cpu-fast-5min.json: 3620 steps, 31.07 dB / SSIM 0.922 on the
+    20 held-out views, 12.7 K rays/s, peak RSS 674 MB).
 
     bf16 MLP heads (``field.mlp_bf16``) are not part of the preset: a bf16 colour head was +7 %
     rays/s on an AMX machine and about 5x slower on AVX2-only CPUs, so the per-machine
@@ -342,9 +329,9 @@ def _cpu_fast() -> NerfactoConfig:
     cfg.field.grid.max_res = 1024
     cfg.fit.appearance = "auto"
     cfg.fit.pose_refinement = "auto"
-    # render chunks that stay in cache: a 320x240 frame took 12.6 s in chunks of 32768 rays and
-    # 3.3 s in chunks of 1024, an 80x60 preview 2.8 s vs 0.35 s (placeholder bench-room model,
-    # 2 threads, load 2.6-3.4; /tmp/nf/chunk.py)
+    # a render chunk small enough to stay in cache; the per-machine calibration times it against
+    # larger ones and keeps the faster (nerf/calibrate.py CHUNKS; `cloudstudio doctor` shows the
+    # timings, `cloudstudio bench calibration` compares the choice with this fixed 1024)
     cfg.eval_num_rays_per_chunk = 1024
     cfg.mixed_precision = False
     # float32 heads: bf16 is a question of how to compute on a given CPU, which the per-machine

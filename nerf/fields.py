@@ -67,8 +67,9 @@ def run_mlp(net: nn.Module, x: torch.Tensor, bf16: bool = False) -> torch.Tensor
     ``bf16``: on CPU the GEMMs run under bf16 autocast (FieldConfig.mlp_bf16; the output is cast
     back to x's dtype, relative error ~3e-3); ignored on other devices.
     Without gradients on CPU float32 each Linear + ReLU is one oneDNN call (bias and ReLU fused
-    into the GEMM: 0.42x the CPU time of the unfused head on (24576, 31) rows, bit-identical
-    output; /tmp probe, reproduced by tests/nerf/test_fields.py's equality check)."""
+    into the GEMM, fewer passes over the rows; the output is bit-identical, which
+    tests/nerf/test_fields.py checks). It is one of the fast kernels (nerf/kernels.py): whether
+    they pay on a machine is measured by its calibration, `cloudstudio bench calibration`."""
     if bf16 and bf16_usable(x):
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return net(x).to(x.dtype)
