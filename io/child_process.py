@@ -13,6 +13,8 @@ Child side: ``protocol_stream()`` returns an ``Emitter`` on a duplicate of stdou
 stdout at stderr, so a stray print (Python or C) can never corrupt the protocol;
 ``read_commands(stream, on_command)`` feeds stdin lines to ``on_command`` and calls
 ``on_command("eof")`` when the parent has gone.
+Settings: a child's settings are a frozen dataclass deriving from ``JsonSettings``, sent as one
+JSON object on its command line (``to_json`` / ``from_json``), so their defaults live in one place.
 
 Thread affinity: a ChildProcess is driven from one parent thread (a job's worker); ``send`` may be
 called from any thread.
@@ -20,6 +22,7 @@ called from any thread.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -135,3 +138,31 @@ def error_fields(exc: BaseException) -> dict:
     if isinstance(exc, UserError):
         return {"user": True, "what": exc.what, "fix": exc.fix, "detail": ""}
     return {"user": False, "what": f"{type(exc).__name__}: {exc}", "fix": "", "detail": traceback.format_exc()}
+
+
+class JsonSettings:
+    """Base of a child process's settings (a frozen dataclass of int, float and str fields,
+    optionally ``| None``): ``to_json`` for the parent, ``from_json`` for the child (ValueError
+    for anything but a JSON object of known fields with values of the declared types). A
+    subclass's ``__post_init__`` calls ``check_types()`` and adds its own range checks."""
+
+    _TYPES = {"int": (int,), "float": (int, float), "str": (str,)}
+
+    def check_types(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            kind, _, rest = str(f.type).partition(" | ")
+            if rest == "None" and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, self._TYPES[kind]):
+                raise ValueError(f"{type(self).__name__}.{f.name} must be {f.type}, got {value!r}")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str):
+        doc = json.loads(text)
+        if not isinstance(doc, dict) or not set(doc) <= {f.name for f in dataclasses.fields(cls)}:
+            raise ValueError(f"not {cls.__name__}: {text[:80]!r}")
+        return cls(**doc)

@@ -37,7 +37,6 @@ thread that reads commands.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -47,7 +46,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cloudstudio.io.child_process import ChildProcess, Emitter, error_fields, protocol_stream, start_command_reader
+from cloudstudio.io.child_process import (
+    ChildProcess,
+    Emitter,
+    JsonSettings,
+    error_fields,
+    protocol_stream,
+    start_command_reader,
+)
 
 EVENTS = ("started", "progress", "snapshot", "proxy", "done", "error")
 COMMANDS = ("pause", "resume", "cancel")
@@ -59,7 +65,7 @@ class ProtocolError(ValueError):
 
 
 @dataclass(frozen=True)
-class ProcessSettings:
+class ProcessSettings(JsonSettings):
     """How the training process reports to its parent (sent to it as JSON, like the
     TrainConfig); the only place these defaults live. Seconds; ``proxy_every_s`` < 0: no
     proxies; ``proxy_views``: capture cameras a proxy is baked from (nerf.proxy.proxy_cameras);
@@ -73,26 +79,9 @@ class ProcessSettings:
     nice: int = 10
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            ok = isinstance(value, int) if f.type == "int" else isinstance(value, int | float)
-            if isinstance(value, bool) or not ok:
-                raise ValueError(f"ProcessSettings.{f.name} must be {'an integer' if f.type == 'int' else 'a number'}, "
-                                 f"got {value!r}")
+        self.check_types()
         if self.proxy_views < 1:
             raise ValueError(f"ProcessSettings.proxy_views must be at least 1, got {self.proxy_views}")
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self))
-
-    @classmethod
-    def from_json(cls, text: str) -> ProcessSettings:
-        """Parse and check (ValueError for anything that is not these settings)."""
-        doc = json.loads(text)
-        names = {f.name for f in dataclasses.fields(cls)}
-        if not isinstance(doc, dict) or not set(doc) <= names:
-            raise ValueError(f"not ProcessSettings: {text[:80]!r}")
-        return cls(**doc)
 
 
 def parse_event(line: str) -> dict[str, Any]:

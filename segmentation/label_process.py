@@ -20,7 +20,6 @@ are the editor's). The stage itself is segmentation.labelling, as for `cloudstud
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -28,14 +27,14 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from cloudstudio.io.child_process import ChildProcess, error_fields, protocol_stream, start_command_reader
+from cloudstudio.io.child_process import ChildProcess, JsonSettings, error_fields, protocol_stream, start_command_reader
 from cloudstudio.segmentation.labelling import KINDS
 
 EVENTS = ("progress", "kind", "done", "cancelled", "error")
 
 
 @dataclass(frozen=True)
-class LabelSettings:
+class LabelSettings(JsonSettings):
     """What the labelling process does and at what priority (sent to it as JSON); the only place
     these defaults live. ``kind``: one of labelling.KINDS; ``scale`` / ``max_views`` None: the
     views and render scale measured for that kind (segmentation.labelling); ``nice``: how far
@@ -47,26 +46,11 @@ class LabelSettings:
     nice: int = 5
 
     def __post_init__(self) -> None:
-        def integer(v) -> bool:
-            return isinstance(v, int) and not isinstance(v, bool)
-
+        self.check_types()
         if self.kind not in KINDS:
             raise ValueError(f"LabelSettings.kind must be one of {KINDS}, got {self.kind!r}")
-        if self.scale is not None and not ((integer(self.scale) or isinstance(self.scale, float)) and self.scale > 0):
-            raise ValueError(f"LabelSettings.scale must be a positive number or None, got {self.scale!r}")
-        if not (self.max_views is None or integer(self.max_views)) or not integer(self.nice):
-            raise ValueError(f"LabelSettings.max_views (or None) and nice must be integers, got {self}")
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self))
-
-    @classmethod
-    def from_json(cls, text: str) -> LabelSettings:
-        """Parse and check (ValueError for anything that is not these settings)."""
-        doc = json.loads(text)
-        if not isinstance(doc, dict) or not set(doc) <= {f.name for f in dataclasses.fields(cls)}:
-            raise ValueError(f"not LabelSettings: {text[:80]!r}")
-        return cls(**doc)
+        if self.scale is not None and not self.scale > 0:
+            raise ValueError(f"LabelSettings.scale must be positive, got {self.scale!r}")
 
 
 def start(project: Path, log_path: Path, settings: LabelSettings = LabelSettings()) -> ChildProcess:
