@@ -37,6 +37,7 @@ from cloudstudio.editor import i18n
 from cloudstudio.editor.commands import IDENTITY, EditStack
 from cloudstudio.editor.jobs import JobEvent, JobStatus, apply_event, without
 from cloudstudio.nerf.config import PRESET_NAMES
+from cloudstudio.nerf.training import CPU_PRESET
 
 Subscriber = Callable[["Changed"], None]
 
@@ -156,7 +157,7 @@ class EditorState:
     language = _Field()
     edits = _Field()
 
-    def __init__(self, *, preset: str = "cpu-fast", language: str = i18n.DEFAULT_LANGUAGE,
+    def __init__(self, *, preset: str = CPU_PRESET, language: str = i18n.DEFAULT_LANGUAGE,
                  camera: CameraView | None = None) -> None:
         self._owner = threading.get_ident()
         self._values: dict[str, Any] = {

@@ -86,8 +86,9 @@ class ProjectPanel:
         except UserError as exc:
             self.app.show_error(exc.what, exc.fix)
 
-    def ingest(self, source: Path, out: Path | None = None, train: bool = True, max_frames: int = 150):
-        """Ingest `source` into a new project, then open it (and start training)."""
+    def ingest(self, source: Path, out: Path | None = None, train: bool = True, max_frames: int | None = None):
+        """Ingest `source` into a new project, then open it (and start training); ``max_frames``
+        None: io.capture.CaptureConfig's keyframe budget."""
         from cloudstudio.editor.ui.training import ingest_job
         out = out or project_folder_for(source)
 

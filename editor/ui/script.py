@@ -89,8 +89,9 @@ class ScriptRunner:
         panel = self.editor.panels["train"]
         if "preset" in a:
             self.editor.state.preset = a["preset"]
-        panel.start(max_steps=a.get("steps"), fresh=bool(a.get("fresh", False)),
-                    snapshot_every_s=float(a.get("snapshot_every_s", 10.0)), early_stop=False)
+        every = float(a["snapshot_every_s"]) if "snapshot_every_s" in a else None  # None: the panel's
+        panel.start(max_steps=a.get("steps"), fresh=bool(a.get("fresh", False)), snapshot_every_s=every,
+                    early_stop=False)
 
     def _poll_wait_step(self, a) -> bool:
         panel = self.editor.panels["train"]
