@@ -52,7 +52,7 @@ def add_parser(bench_subparsers) -> None:
 def main(args) -> int:
     if args.worker:
         return _worker(args)
-    from cloudstudio.bench.nerf import _synthetic_folder
+    from cloudstudio.bench.nerf import synthetic_folder
     from cloudstudio.io.atomic import atomic_write_json
     from cloudstudio.io.errors import InputError
 
@@ -64,7 +64,7 @@ def main(args) -> int:
         raise InputError("--repeats and --turns must be at least 1.", "Pass positive numbers.")
     work = Path(args.work or tempfile.mkdtemp(prefix="bench-calibration-"))
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    _synthetic_folder(work, "bench-room", {})  # rendered once, shared by the workers
+    synthetic_folder(work, "bench-room", {})  # rendered once, shared by the workers
     results = {}
     for isa in isas:
         out = work / f"worker-{isa}.json"

@@ -158,15 +158,14 @@ def gt_depth_views(scene_dir: Path, cameras: list, indices: list[int]):
     """RGBDViews of the ground-truth depth (z -> ray distance) at full resolution: the oracle
     that separates the bake pipeline's error from the radiance field's."""
     import cv2
+    from cloudstudio.io.geometry import z_to_distance
     from cloudstudio.nerf.bake import RGBDView
 
     out = []
     for (intr, c2w), i in zip(cameras, indices):
         z = np.load(scene_dir / "depth" / f"{i:05d}.npy").astype(np.float64)
-        v, u = np.mgrid[0:intr.height, 0:intr.width]
-        ray = np.sqrt(((u + 0.5 - intr.cx) / intr.fx) ** 2 + ((v + 0.5 - intr.cy) / intr.fy) ** 2 + 1)
         rgb = np.ascontiguousarray(cv2.imread(str(scene_dir / "images" / f"{i:05d}.png"))[..., ::-1])
-        out.append(RGBDView(rgb, (z * ray).astype(np.float32), (z > 0).astype(np.float32), intr, c2w))
+        out.append(RGBDView(rgb, z_to_distance(z, intr), (z > 0).astype(np.float32), intr, c2w))
     return out
 
 

@@ -133,13 +133,13 @@ def load_scene(name: str, work: Path, data_dir: Path | None, overrides: dict):
             return scene, scene.train_indices, scene.test_indices, "every 8th image by sorted name held out"
         scene = load_transforms_json(root)
         return scene, scene.train_indices, scene.test_indices, "transforms_train.json / transforms_test.json"
-    folder, train_idx, test_idx = _synthetic_folder(work, name, overrides)
+    folder, train_idx, test_idx = synthetic_folder(work, name, overrides)
     scene = load_transforms_json(folder / "transforms.json")
     scene.train_indices, scene.test_indices = train_idx, test_idx
     return scene, train_idx, test_idx, "the generator's held-out views (gt.json test_indices)"
 
 
-def _synthetic_folder(work: Path, name: str, overrides: dict) -> tuple[Path, list[int], list[int]]:
+def synthetic_folder(work: Path, name: str, overrides: dict) -> tuple[Path, list[int], list[int]]:
     """Render (or reuse) WORK/scene; -> (folder, train indices, test indices)."""
     from cloudstudio.io.errors import InputError
     from cloudstudio.io.synthetic import write_scene

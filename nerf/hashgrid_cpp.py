@@ -48,15 +48,19 @@ def build_directory() -> Path:
     else:
         base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "cloudstudio" / "torch_extensions"
     tag = f"py{sys.version_info.major}{sys.version_info.minor}_torch{torch.__version__.replace('+', '_')}"
-    return base / tag / f"hashgrid_{_source_hash()}"
+    return base / tag / f"hashgrid_{source_hash()}"
 
 
 @functools.lru_cache(maxsize=1)
-def _source_hash() -> str:
+def source_hash() -> str:
+    """The first 10 hex digits of the SHA-256 of the C++ sources (names the build, keys plans)."""
     h = hashlib.sha256()
     for src in SOURCES:
         h.update(src.read_bytes())
     return h.hexdigest()[:10]
+
+
+_source_hash = source_hash  # the old name, still called by nerf/compute.py
 
 
 def missing_tools() -> str | None:
@@ -92,7 +96,7 @@ def _load_once():
     from torch.utils.cpp_extension import load
     folder = build_directory()
     folder.mkdir(parents=True, exist_ok=True)
-    name = f"cloudstudio_hashgrid_{_source_hash()}"
+    name = f"cloudstudio_hashgrid_{source_hash()}"
     if not (folder / f"{name}.so").exists():
         _log.info("building the C++ hash grid in %s (first use on this machine, ~30-60 s)", folder)
     start = time.perf_counter()
