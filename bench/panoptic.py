@@ -38,6 +38,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from cloudstudio.nerf.training import CPU_PRESET
+
 DEFAULT_SIZE = (320, 240)
 # the after-training default is `segment`'s own (segmentation.labelling: 12 views of about
 # 320x240 pixels, the synthetic rooms' full size); the sweep varies the render scale and views
@@ -81,7 +83,7 @@ def evaluate(scene_dir: Path, voxel: float | None = None, max_views: int | None 
             "segments": _segments(scene)}
 
 
-def train_room(scene_dir: Path, minutes: float, preset: str = "cpu-fast", log=print) -> dict:
+def train_room(scene_dir: Path, minutes: float, preset: str = CPU_PRESET, log=print) -> dict:
     """Train (or resume up to ``minutes`` in total) the field of a synthetic scene folder on the CPU."""
     from cloudstudio.nerf.training import build_trainer, resume_or_preset
 

@@ -36,7 +36,7 @@ from typing import Any
 
 from cloudstudio.editor.jobs import Bridge, Cancelled, JobContext
 from cloudstudio.nerf.train_process import ProcessSettings
-from cloudstudio.nerf.training import CPU_PRESET
+from cloudstudio.nerf.training import CPU_PRESET, discard_model, resume_or_preset
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,6 @@ class Sample:
 
 
 def _config(project: Path, settings: TrainSettings):
-    from cloudstudio.nerf.training import resume_or_preset
     # a resumed run keeps the preset it was started with (as `cloudstudio train` does)
     cfg, _saved = resume_or_preset(project / "model", settings.preset)
     cfg.device = settings.device
@@ -94,7 +93,6 @@ def train_job(project: Path, settings: TrainSettings, bridge: Bridge,
         from cloudstudio.io.errors import UserError
         from cloudstudio.nerf.render_api import TrainedModel
         from cloudstudio.nerf.train_process import TrainProcess, load_proxy
-        from cloudstudio.nerf.training import discard_model
         ctx.progress(0, None, "")
         if settings.fresh:
             discard_model(project)
