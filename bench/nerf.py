@@ -114,18 +114,14 @@ def add_parser(bench_subparsers) -> None:
     p.set_defaults(func=main)
 
 
-def default_data_dir() -> Path:
-    from cloudstudio.bench.sfm import default_data_dir as sfm_data_dir
-    return sfm_data_dir()
-
-
 def load_scene(name: str, work: Path, data_dir: Path | None, overrides: dict):
     """-> (SceneData, train indices, test indices, split description)."""
+    from cloudstudio.bench.data import data_dir as shared_data_dir
     from cloudstudio.io.dataset import load_colmap_model, load_transforms_json
     from cloudstudio.io.errors import InputError
 
     if name in REAL_SCENES:
-        root = (data_dir or default_data_dir()) / name
+        root = (data_dir or shared_data_dir()) / name
         if not root.is_dir():
             raise InputError(f"The real capture '{root}' is missing.", "Pass --data with the shared data folder.")
         if name == "cup":

@@ -36,7 +36,6 @@ from cloudstudio.bench.data import data_dir
 
 STRECHA = ("fountain-P11", "Herz-Jesus-P8")
 SCENES = ("synthetic",) + STRECHA + ("beer", "room_video")
-default_data_dir = data_dir  # the old name (bench/nerf.py imports it)
 
 
 def pose_errors(est_c2w: np.ndarray, ref_c2w: np.ndarray) -> tuple[float, float]:
@@ -236,7 +235,7 @@ def print_table(rec: dict) -> None:
 
 
 def main(args) -> int:
-    data = Path(args.data) if args.data else default_data_dir()
+    data = Path(args.data) if args.data else data_dir()
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="cloudstudio-bench-sfm-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
