@@ -159,6 +159,12 @@ def views_points(views: Sequence[RGBDView], min_accumulation: float, depth_edge:
 _views_points = views_points  # the old name, still imported by nerf/export.py
 
 
+def views_voxel(views: Sequence[RGBDView], min_accumulation: float, config: BakeConfig = BakeConfig()) -> float:
+    """The default voxel of a bake of ``views``: ``default_voxel`` of their valid back-projected
+    points at ``config.voxel_fraction`` (the voxel follows the capture's units)."""
+    return default_voxel(views_points(views, min_accumulation, config.depth_edge)[0], config.voxel_fraction)
+
+
 # ------------------------------------------------------------------------------ point cloud
 def cloud_from_views(views: Sequence[RGBDView], min_accumulation: float = 0.9, voxel: float | None = None,
                      config: BakeConfig = BakeConfig(),
@@ -218,8 +224,7 @@ def mesh_from_views(views: Sequence[RGBDView], min_accumulation: float = 0.9, vo
 
     o3d = import_open3d()
     if voxel is None:
-        voxel = default_voxel(views_points(views[::max(1, len(views) // 10)], min_accumulation,
-                                           config.depth_edge)[0], config.voxel_fraction)
+        voxel = views_voxel(views[::max(1, len(views) // 10)], min_accumulation, config)
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=voxel, sdf_trunc=config.trunc_voxels * voxel,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
