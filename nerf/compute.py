@@ -14,7 +14,8 @@ plan is measured once per machine and workload (nerf/calibrate.py, a few seconds
 synthetic batch) and cached in ``cache_path()`` (``$CLOUDSTUDIO_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/cloudstudio``, else ``~/.cache/cloudstudio``: compute-plans.json) under a key
 made of the machine's fingerprint (CPU model, flags, torch version and capability, ISA limits:
-nerf/machine.py), the kernels' source hash and the workload's shape; a new CPU, torch or
+nerf/machine.py), the kernels' source hash, the workload's shape and the load class
+(``load_class``: a busy and a quiet machine each get their own plan); a new CPU, torch or
 kernel source calibrates afresh, and ``recalibrate=True`` (``--calibrate``) always does. A
 CUDA device needs no CPU plan: it gets ``fixed_plan``. ``CLOUDSTUDIO_COMPUTE=fixed`` turns the
 calibration off (the test suite does, for reproducible numerics): the plan is then
@@ -122,15 +123,30 @@ def workload(cfg: NerfactoConfig) -> dict:
             "levels": f.grid.num_levels}
 
 
+BUSY_LOAD_PER_CORE = 0.75  # 1-minute load at or above this times the cores: a "busy" machine
+
+
+def load_class(info: dict) -> str:
+    """"busy" or "quiet": whether other work already keeps the cores occupied. The best thread
+    count differs between the two (on a busy 2-core machine OpenMP joins wait on preempted
+    threads), so each has its own plan, measured the first time the machine is in that state."""
+    load = info.get("load")
+    if not load:
+        return "quiet"
+    return "busy" if load[0] >= BUSY_LOAD_PER_CORE * max(1, int(info.get("cores") or 1)) else "quiet"
+
+
 def cache_key(cfg: NerfactoConfig, info: dict | None = None) -> str:
     from cloudstudio.nerf import hashgrid_cpp
-    from cloudstudio.nerf.machine import fingerprint
+    from cloudstudio.nerf.machine import describe, fingerprint
 
+    info = info or describe()
     try:
         kernels_hash = hashgrid_cpp._source_hash()
     except OSError:
         kernels_hash = "missing"
-    return fingerprint(info, {"workload": workload(cfg), "kernels": kernels_hash, "v": CACHE_VERSION})
+    return fingerprint(info, {"workload": workload(cfg), "kernels": kernels_hash, "v": CACHE_VERSION,
+                              "load": load_class(info)})
 
 
 def read_cache() -> dict:
@@ -200,8 +216,8 @@ def plan_for(cfg: NerfactoConfig, device: str = "auto", recalibrate: bool = Fals
     entry = None if recalibrate else cached_entry(cfg, info)
     if entry is not None:
         plan = ComputePlan.from_dict(entry["plan"])
-        say(f"Compute plan (measured on this machine {time.strftime('%Y-%m-%d', time.localtime(entry['created']))}): "
-            f"{plan.describe()}")
+        say(f"Compute plan (measured on this machine {time.strftime('%Y-%m-%d', time.localtime(entry['created']))}, "
+            f"{load_class(info)}): {plan.describe()}")
         return plan
     if not measure:
         return ComputePlan((), 0, int(cfg.eval_num_rays_per_chunk), "fast")
@@ -209,9 +225,10 @@ def plan_for(cfg: NerfactoConfig, device: str = "auto", recalibrate: bool = Fals
     result = calibrate(cfg)
     entry = {"plan": result.plan.to_dict(), "created": time.time(), "seconds": result.seconds,
              "timings_ms": result.timings_ms, "why": result.why, "machine": info,
-             "workload": workload(cfg)}
+             "workload": workload(cfg), "load_class": load_class(info)}
     where = store(cfg, entry, info)
-    say(f"Calibrated this machine in {result.seconds:.1f} s: {result.plan.describe()} ({'; '.join(result.why)})"
+    say(f"Calibrated this machine ({load_class(info)}) in {result.seconds:.1f} s: {result.plan.describe()} "
+        f"({'; '.join(result.why)})"
         + (f"; cached in {where}" if where else ""))
     return result.plan
 

@@ -30,7 +30,11 @@ def tiny_model_config():
 
 @pytest.fixture
 def calibrating(tmp_path, monkeypatch):
-    """Calibration on, with a private, empty cache folder."""
+    """Calibration on, with a private, empty cache folder, on a machine whose load stays quiet
+    (the load class is part of the cache key: a real load drifting across it would flake)."""
+    from cloudstudio.nerf import machine
+
+    monkeypatch.setattr(machine, "load_average", lambda: [0.0, 0.0, 0.0])
     monkeypatch.setenv("CLOUDSTUDIO_COMPUTE", "auto")
     monkeypatch.setenv("CLOUDSTUDIO_CACHE_DIR", str(tmp_path / "cache"))
     threads, mode = torch.get_num_threads(), kernels.mode()
@@ -165,6 +169,25 @@ def test_a_new_torch_or_isa_limit_calibrates_again(calibrating, monkeypatch) -> 
     monkeypatch.setattr(torch, "__version__", "9.9.9")
     plan_for(cfg, "cpu", report=lambda s: None)
     assert len(calls) == 3
+
+
+def test_a_busy_and_a_quiet_machine_each_get_their_own_plan(calibrating, monkeypatch) -> None:
+    from cloudstudio.nerf import machine
+
+    calls = _fake_calibrations(monkeypatch, ComputePlan())
+    cores = machine.usable_cores()
+    cfg = tiny_model_config()
+    plan_for(cfg, "cpu", report=lambda s: None)
+    plan_for(cfg, "cpu", report=lambda s: None)
+    assert len(calls) == 1
+    monkeypatch.setattr(machine, "load_average", lambda: [cores * 1.0, 0.0, 0.0])  # busy now
+    said = []
+    plan_for(cfg, "cpu", report=said.append)
+    plan_for(cfg, "cpu", report=said.append)
+    assert len(calls) == 2 and "(busy)" in said[0] and "busy" in said[1]
+    assert compute.load_class({"load": [0.74 * cores], "cores": cores}) == "quiet"
+    assert compute.load_class({"load": [0.75 * cores], "cores": cores}) == "busy"
+    assert compute.load_class({"load": None, "cores": cores}) == "quiet"
 
 
 @pytest.mark.parametrize("garbage", [b"", b"{not json", b"[]", b'{"version": 1, "entries": {"k": 5}}',
