@@ -58,6 +58,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 PRESETS = ("nerfacto", "cpu-fast", "big")
 REAL_SCENES = ("cup", "figurine")
 REAL_SCALE = 0.5
@@ -97,6 +99,10 @@ def add_parser(bench_subparsers) -> None:
                    help="auto (default): this machine's calibrated compute plan, as `cloudstudio train` uses; "
                         "fixed: what the preset's config says (nerf/compute.py)")
     p.add_argument("--calibrate", action="store_true", help="with --compute auto: measure the plan again first")
+    p.add_argument("--method", choices=("nerfacto", "depth-nerfacto"), default="nerfacto",
+                   help="nerfacto (default) or depth-nerfacto (sparse-point depth supervision)")
+    p.add_argument("--depth-loss-mult", type=float, default=None,
+                   help="depth-nerfacto's depth loss weight (default nerf.config.DEPTH_NERFACTO_LOSS_MULT)")
     p.add_argument("--keep-model", action="store_true",
                    help="save the trained model into WORK/scene/model (a project `bench export --project` takes)")
     p.add_argument("--no-render-times", action="store_true", help="skip the render-time measurement")
@@ -226,7 +232,8 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
                image_scale: float, eval_rays: int | None = None, at_steps: set[int] | None = None,
                schedule: bool = True, report_at: list[float] | None = None,
                at_minutes: list[dict] | None = None,
-               max_views: int | None = None, pixels: str | None = None, plan=None
+               max_views: int | None = None, pixels: str | None = None, plan=None,
+               method: str = "nerfacto", depth_loss_mult: float | None = None
                ) -> tuple[object, object, list[list[float]], float]:
     """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds).
     Each mark of ``report_at`` (minutes) appends a full held-out evaluation to ``at_minutes``.
@@ -235,7 +242,10 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
     from cloudstudio.nerf.evaluate import evaluate_views
     from cloudstudio.nerf.trainer import TrainConfig, Trainer
 
-    cfg = TrainConfig.for_preset(preset, minutes=minutes, device=device, early_stop=False, image_scale=image_scale)
+    cfg = TrainConfig.for_preset(preset, method, minutes=minutes, device=device, early_stop=False,
+                                 image_scale=image_scale)
+    if depth_loss_mult is not None:
+        cfg.model.losses.depth_loss_mult = depth_loss_mult
     cfg.max_steps = max_steps if max_steps is not None else 10**9  # the time budget decides
     cfg.model.steps_per_eval_batch = 0  # the curve is evaluated here
     if pixels is not None:
@@ -343,8 +353,12 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
     trainer, summary, points, warm = train_ours(args.preset, train, held, args.minutes, args.max_steps,
                                                 args.device, scale, eval_rays, report_at=report_at,
                                                 at_minutes=at_minutes, max_views=max_views,
-                                                pixels=getattr(args, "pixels", None), plan=plan)
-    scores = evaluate_views(trainer.model, held, trainer.model.cfg.eval_num_rays_per_chunk, max_views=max_views)
+                                                pixels=getattr(args, "pixels", None), plan=plan,
+                                                method=getattr(args, "method", "nerfacto"),
+                                                depth_loss_mult=getattr(args, "depth_loss_mult", None))
+    gt_depth = _gt_depths(work, args.scene, test_idx)
+    scores = evaluate_views(trainer.model, held, trainer.model.cfg.eval_num_rays_per_chunk, max_views=max_views,
+                            keep_depth=gt_depth is not None)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     intr = held.intrinsics[0]
     result = {"scene": args.scene, "preset": args.preset, "test_psnr": scores.mean_psnr,
@@ -362,6 +376,10 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
               "preset_config": dataclasses.asdict(trainer.cfg.model), "nerf_source_sha256": source_sha,
               "load": {"before": load_before, "after_ours": _loadavg()},
               "machine": machine, "compute": compute, "compute_plan": trainer.plan.to_dict()}
+    result["method"] = trainer.cfg.method
+    result["depth_loss_mult"] = trainer.cfg.model.losses.depth_loss_mult
+    if gt_depth is not None:
+        result.update(_depth_metrics(scores, held, gt_depth))
     if report_at:
         result["at_minutes"] = at_minutes
     if not getattr(args, "no_render_times", False):
@@ -375,6 +393,25 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
         from cloudstudio.bench.nerfstudio import add_nerfstudio
         add_nerfstudio(result, args, scene, train, held, train_idx, test_idx, work)
     return result
+
+
+def _gt_depths(work: Path, scene: str, test_idx: list[int]) -> list[np.ndarray] | None:
+    """Ground-truth z-depth (metres) of a synthetic scene's held-out views, None for real ones."""
+    folder = work / "scene"
+    if scene in REAL_SCENES or not (folder / "gt.json").is_file():
+        return None
+    return [np.load(folder / "depth" / f"{i:05d}.npy").astype(np.float32) for i in test_idx]
+
+
+def _depth_metrics(scores, held, gt_depth: list[np.ndarray]) -> dict:
+    """depth_abs_rel_median / depth_within_5pct of the rendered held-out depth (model-unit ray
+    distance -> capture metres -> z-depth) against the ground truth (nerf.evaluate.depth_errors)."""
+    from cloudstudio.io.geometry import distance_to_z
+    from cloudstudio.nerf.evaluate import depth_errors
+
+    scale = float(np.cbrt(np.linalg.det(np.asarray(held.to_model, np.float64)[:3, :3])))
+    pred = [distance_to_z(d / scale, held.intrinsics[k]) for k, d in enumerate(scores.depths)]
+    return depth_errors(pred, gt_depth[:len(pred)])
 
 
 def _torch_threads() -> int:
@@ -417,6 +454,9 @@ def print_table(result: dict) -> None:
             ("train seconds", f"{result['train_seconds']:.1f}"), ("rays/s", f"{result['rays_per_s']:.0f}"),
             ("test PSNR (dB)", f"{result['test_psnr']:.2f}"), ("test SSIM", f"{result['test_ssim']:.4f}"),
             ("peak RSS (MB)", f"{result['peak_rss_mb']:.0f}"), ("stopped by", result["stop_reason"])]
+    if result.get("depth_abs_rel_median") is not None:
+        rows += [("depth abs rel (median)", f"{100 * result['depth_abs_rel_median']:.2f} %"),
+                 ("depth within 5 %", f"{100 * result['depth_within_5pct']:.1f} %")]
     rows += [(f"render {k} (ms)", f"{v:.0f}") for k, v in result.get("render_ms", {}).items()]
     rows += [(f"at {a['minutes']:g} min", f"{a['test_psnr']:.2f} dB, SSIM {a['test_ssim']:.4f}, step {a['step']}")
              for a in result.get("at_minutes", [])]

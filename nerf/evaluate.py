@@ -82,6 +82,9 @@ def ssim(pred, target, data_range: float = 1.0) -> float:
 class ViewScores:
     psnr: list[float]
     ssim: list[float]
+    # with keep_depth: each view's rendered median depth (H, W) float32, distance along the
+    # pixel's ray in MODEL units (divide by the model's scale for capture units)
+    depths: list[np.ndarray] | None = None
 
     @property
     def mean_psnr(self) -> float:
@@ -92,13 +95,14 @@ class ViewScores:
         return float(np.mean(self.ssim))
 
 
-def evaluate_views(model, data, chunk: int | None = None, max_views: int | None = None) -> ViewScores:
+def evaluate_views(model, data, chunk: int | None = None, max_views: int | None = None,
+                   keep_depth: bool = False) -> ViewScores:
     """PSNR and SSIM of every image of ``data`` (a RayDataset, usually the held-out views) rendered
-    by ``model`` in eval mode."""
+    by ``model`` in eval mode; ``keep_depth`` also keeps each view's rendered depth."""
     from cloudstudio.nerf.model import render_in_chunks
 
     device = next(model.parameters()).device
-    scores = ViewScores([], [])
+    scores = ViewScores([], [], [] if keep_depth else None)
     for k in range(len(data) if max_views is None else min(max_views, len(data))):
         b = data.image_rays(k).to(device)
         out = render_in_chunks(model, model.make_rays(b.origins, b.directions, None), chunk)
@@ -107,4 +111,28 @@ def evaluate_views(model, data, chunk: int | None = None, max_views: int | None 
         gt = data.image(k)
         scores.psnr.append(psnr(img, gt))
         scores.ssim.append(ssim(img, gt))
+        if keep_depth:
+            scores.depths.append(out.depth.reshape(intr.height, intr.width).float().cpu().numpy())
     return scores
+
+
+def depth_errors(pred_z: list[np.ndarray], gt_z: list[np.ndarray]) -> dict:
+    """Relative z-depth error of rendered views against ground truth, over the pixels where the
+    ground truth has a surface (z > 0): {"depth_abs_rel_median": median |z - z_gt| / z_gt,
+    "depth_abs_rel_mean", "depth_within_5pct": fraction with |z - z_gt| <= 0.05 z_gt,
+    "depth_pixels"}. Non-finite predictions count as wrong (relative error inf)."""
+    rel = []
+    for z, g in zip(pred_z, gt_z):
+        if z.shape != g.shape:
+            raise ValueError(f"depth shapes differ: rendered {z.shape}, ground truth {g.shape}")
+        ok = np.isfinite(g) & (g > 0)
+        err = np.abs(np.where(np.isfinite(z), z, np.inf)[ok] - g[ok]) / g[ok]
+        rel.append(err)
+    r = np.concatenate(rel) if rel else np.zeros(0)
+    if len(r) == 0:
+        return {"depth_abs_rel_median": None, "depth_abs_rel_mean": None, "depth_within_5pct": None,
+                "depth_pixels": 0}
+    finite = r[np.isfinite(r)]
+    return {"depth_abs_rel_median": float(np.median(r)),
+            "depth_abs_rel_mean": float(finite.mean()) if len(finite) else None,
+            "depth_within_5pct": float(np.mean(r <= 0.05)), "depth_pixels": int(len(r))}

@@ -70,6 +70,11 @@ def test_bench_nerf_tiny_scene(tmp_path) -> None:
     assert doc["preset_config"] == json.loads(json.dumps(want))
     assert len(doc["nerf_source_sha256"]) == 12 and doc["eval_rays"] == 512 and "render_ms" not in doc
     assert "vs" not in doc and "nerfstudio" not in doc
+    # a synthetic scene scores its rendered depth against the ground truth too
+    assert doc["method"] == "nerfacto" and doc["depth_loss_mult"] == 0.0
+    assert 0 < doc["depth_abs_rel_median"] < math.inf and 0 <= doc["depth_within_5pct"] <= 1  # 12 steps: far off
+    assert doc["depth_pixels"] > 0.5 * 2 * 48 * 36
+    assert doc["machine"]["cores"] >= 1 and doc["compute"] == "auto" and "mlp_bf16" in doc["compute_plan"]
     assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # a second run reuses the rendered scene only when it is the same one
     with pytest.raises(InputError):

@@ -75,3 +75,18 @@ def test_mismatched_or_tiny_images_are_refused() -> None:
         ssim(np.zeros((12, 12, 3)), np.zeros((12, 13, 3)))
     with pytest.raises(ValueError, match="11x11"):
         ssim(np.zeros((8, 12, 3)), np.zeros((8, 12, 3)))
+
+
+def test_depth_errors_known_answer() -> None:
+    from cloudstudio.nerf.evaluate import depth_errors
+
+    gt = np.array([[1.0, 2.0], [4.0, 0.0]], np.float32)  # 0: no surface, not counted
+    pred = np.array([[1.01, 2.2], [np.nan, 7.0]], np.float32)
+    e = depth_errors([pred], [gt])
+    # relative errors 0.01, 0.1, inf (NaN prediction) -> median 0.1; within 5 %: 1 of 3
+    assert e["depth_pixels"] == 3 and e["depth_abs_rel_median"] == pytest.approx(0.1, rel=1e-5)
+    assert e["depth_within_5pct"] == pytest.approx(1 / 3)
+    assert e["depth_abs_rel_mean"] == pytest.approx(0.055, rel=1e-4)  # over the finite ones
+    assert depth_errors([], [])["depth_abs_rel_median"] is None
+    with pytest.raises(ValueError, match="shapes"):
+        depth_errors([pred], [gt[:1]])
