@@ -313,8 +313,8 @@ def _cpu_fast() -> NerfactoConfig:
     1e-3) are implemented and switchable but lost on bench-room at this budget, so they stay off.
     All variants use the fused Adam step (nerf/optim.py). The preset's own figures come from
     `cloudstudio bench nerf --scene bench-room --preset cpu-fast --minutes 5`
-    (bench/results/nerf-bench-room-cpu-fast-5min.json: 3620 steps, 31.07 dB / SSIM 0.922 on the
-    20 held-out views, 12.7 K rays/s, peak RSS 674 MB).
+    (bench/results/nerf-bench-room-cpu-fast-5min.json: 3160 steps, 30.81 dB / SSIM 0.917 on the
+    20 held-out views, 10.9 K rays/s, peak RSS 1.1 GB, with this machine's calibrated plan).
 
     bf16 MLP heads (``field.mlp_bf16``) are not part of the preset: a bf16 colour head was +7 %
     rays/s on an AMX machine and about 5x slower on AVX2-only CPUs, so the per-machine
