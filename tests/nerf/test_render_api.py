@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,12 +20,8 @@ from cloudstudio.nerf.render_api import (
     render_view,
 )
 from cloudstudio.nerf.trainer import Trainer
+from helpers.training import tiny_config
 from PIL import Image
-
-_spec = importlib.util.spec_from_file_location("_tt", Path(__file__).with_name("test_trainer.py"))
-_tt = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_tt)
-tiny_config = _tt.tiny_config
 
 
 @pytest.fixture(scope="module")

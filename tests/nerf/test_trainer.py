@@ -13,7 +13,6 @@ import torch
 from cloudstudio.io.dataset import load_transforms_json
 from cloudstudio.io.errors import InputError
 from cloudstudio.nerf import checkpoint as ckpt
-from cloudstudio.nerf.config import HashGridConfig, ProposalNetConfig
 from cloudstudio.nerf.data import RayDataset, model_similarity
 from cloudstudio.nerf.model import LossTerms
 from cloudstudio.nerf.trainer import (
@@ -23,23 +22,7 @@ from cloudstudio.nerf.trainer import (
     Trainer,
     TrainingDiverged,
 )
-
-
-def tiny_config(**overrides) -> TrainConfig:
-    cfg = TrainConfig.for_preset("cpu-fast", device="cpu", **overrides)
-    m = cfg.model
-    m.field.grid = HashGridConfig(num_levels=6, log2_hashmap_size=12, base_res=8, max_res=96)
-    m.field.hidden_dim = m.field.hidden_dim_color = 32
-    m.field.appearance_embed_dim = 4
-    m.proposal_nets = (ProposalNetConfig(num_levels=3, log2_hashmap_size=10, max_res=32, hidden_dim=8),
-                       ProposalNetConfig(num_levels=3, log2_hashmap_size=10, max_res=64, hidden_dim=8))
-    m.sampler.num_proposal_samples_per_ray = (32, 16)
-    m.sampler.num_nerf_samples_per_ray = 12
-    m.train_num_rays_per_batch = 256
-    m.steps_per_eval_batch = 0  # no evaluation unless a test asks for it
-    m.steps_per_save = 0
-    cfg.eval_rays = 512
-    return cfg
+from helpers.training import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -213,14 +196,14 @@ def test_config_json_round_trip_and_unknown_keys() -> None:
 
 
 _KILLED_WORKER = """
-import importlib.util, sys
-spec = importlib.util.spec_from_file_location("tt", sys.argv[1]); tt = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(tt)
+import sys
+sys.path.insert(0, sys.argv[1])  # tests/, for the helpers
+from helpers.training import tiny_config
 from cloudstudio.io.dataset import load_transforms_json
 from cloudstudio.nerf.data import RayDataset, model_similarity
 from cloudstudio.nerf.trainer import Trainer
 scene = load_transforms_json(sys.argv[2])
-cfg = tt.tiny_config(max_steps=10**6)
+cfg = tiny_config(max_steps=10**6)
 cfg.model.steps_per_save = 2
 Trainer(cfg, RayDataset(scene, scene.train_indices, model_similarity(scene)), None, sys.argv[3]).run()
 """
@@ -235,7 +218,8 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(data, transforms, tmp_pat
 
     train, _ = data
     model_dir = tmp_path / "model"
-    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WORKER, __file__, str(transforms), str(model_dir)])
+    tests_dir = str(Path(__file__).resolve().parents[1])
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WORKER, tests_dir, str(transforms), str(model_dir)])
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and proc.poll() is None:
