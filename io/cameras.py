@@ -166,6 +166,25 @@ def colmap_to_c2w(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     return _rigid_inverse(w2c)
 
 
+def c2w_to_colmap_matrix(c2w: np.ndarray) -> np.ndarray:
+    """c2w (4,4) or (N,4,4) -> COLMAP's world-to-camera as (.., 3, 4) [R | t] (what
+    ``pycolmap.Rigid3d(matrix)`` takes); the exact rigid inverse, no quaternion round trip."""
+    return _rigid_inverse(_check_pose(c2w))[..., :3, :4].copy()
+
+
+def intrinsics_to_colmap(intr: Intrinsics) -> tuple[str, list[float]]:
+    """Intrinsics -> (COLMAP camera model name, its params). Same pixel convention (corner
+    origin), so nothing shifts: PINHOLE (fx fy cx cy) without distortion, OPENCV (+ k1 k2 p1 p2)
+    when k3 is 0, else FULL_OPENCV (+ k1 k2 p1 p2 k3 k4 k5 k6 with k4..k6 = 0), whose formulas are
+    OpenCV's. The inverse of ``cloudstudio.io.sfm.intrinsics_from_colmap`` on these models."""
+    base = [intr.fx, intr.fy, intr.cx, intr.cy]
+    if not intr.has_distortion:
+        return "PINHOLE", base
+    if intr.k3 == 0.0:
+        return "OPENCV", base + [intr.k1, intr.k2, intr.p1, intr.p2]
+    return "FULL_OPENCV", base + [intr.k1, intr.k2, intr.p1, intr.p2, intr.k3, 0.0, 0.0, 0.0]
+
+
 def c2w_to_open3d_extrinsic(c2w: np.ndarray) -> np.ndarray:
     """c2w -> Open3D ``extrinsic`` (world-to-camera, OpenCV axes); batched ok."""
     return _rigid_inverse(_check_pose(c2w))
