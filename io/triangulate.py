@@ -32,8 +32,10 @@ reprojection error in pixels; track lengths (M,) int32 (images that see the poin
 Measured on ``write_scene(folder, "bench-room", n_views=12, width=160, height=120)`` (2-core
 machine, ``tests/io/test_triangulate.py`` prints the figures): about 400 points, median distance
 to the nearest ground-truth surface point 2.5 cm in a 5.9 m room, median relative z-depth error
-0.5 %, features + matching + triangulation about 1.2 s. SIFT's first octave -1 (2x upsampling)
-gave 406 points there against 47 with octave 0, hence the automatic choice below.
+0.5 %, the whole import 1.6 s. SIFT's first octave -1 (2x upsampling) gave 406 points there
+against 47 with octave 0, hence the automatic choice below. Beyond ``max_images`` frames an
+evenly spaced subset is triangulated (time stays bounded; the points serve every view) and the
+other cameras are added to the model at their given poses, so it still holds every camera.
 
 Writes ``work_dir/sparse/0`` (the COLMAP model: the given cameras and the points) and, while it
 runs, ``work_dir/triangulation.db`` (removed at the end unless ``keep_database``). Too few points
@@ -79,6 +81,9 @@ class TriangulationConfig:
     exhaustive_max_images: int = 40   # auto: exhaustive up to this many images (780 pairs)
     overlap: int = 10                 # sequential: neighbours matched per image (+ quadratic)
     min_points: int = 100             # fewer raise TooFewPointsError
+    # more frames than this: an evenly spaced subset of this many is triangulated (the points
+    # serve every view; the model still holds every camera), so time stays bounded
+    max_images: int = 400
     min_angle_deg: float = 1.5        # COLMAP's triangulation angle threshold (its default)
     ignore_two_view_tracks: bool = False
     num_threads: int = -1
@@ -208,6 +213,33 @@ def known_reconstruction(db: Path, frames: Sequence[Path], intrinsics: Sequence[
     return rec, ids
 
 
+def _subset(n: int, max_images: int) -> list[int]:
+    """Evenly spaced frame indices, all of them when n <= max_images. Known answer: n=5, max 3
+    -> [0, 2, 4]."""
+    if n <= max_images:
+        return list(range(n))
+    return sorted({int(k) for k in np.linspace(0, n - 1, max(2, max_images)).round()})
+
+
+def _add_unused_cameras(rec, frames: Sequence[Path], intrinsics: Sequence[Intrinsics],
+                        c2w: np.ndarray, used: Sequence[int]) -> None:
+    """Register the frames left out of the subset in `rec` at their given poses (no points), so
+    the model written holds every camera."""
+    import pycolmap
+    cams = {(c.model_name, tuple(c.params), c.width, c.height): i for i, c in rec.cameras.items()}
+    next_image = max(rec.images) + 1
+    for k in sorted(set(range(len(frames))) - set(used)):
+        model, params = intrinsics_to_colmap(intrinsics[k])
+        key = (model, tuple(params), intrinsics[k].width, intrinsics[k].height)
+        if key not in cams:
+            cams[key] = max(rec.cameras) + 1
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(
+                model=model, width=key[2], height=key[3], params=params, camera_id=cams[key]))
+        image = pycolmap.Image(name=frames[k].name, camera_id=cams[key], image_id=next_image)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(c2w_to_colmap_matrix(c2w[k])))
+        next_image += 1
+
+
 def _pipeline_options(config: TriangulationConfig):
     import pycolmap
     op = pycolmap.IncrementalPipelineOptions()
@@ -288,22 +320,28 @@ def triangulate(frames: Sequence[Path], intrinsics: Sequence[Intrinsics], c2w: n
     db = work_dir / "triangulation.db"
     db.unlink(missing_ok=True)
     seconds: dict[str, float] = {}
+    used = _subset(len(frames), config.max_images)
+    sub = ([frames[k] for k in used], [intrinsics[k] for k in used], c2w[used])
     try:
         t0 = time.perf_counter()
-        extract(db, frames, intrinsics, config, progress)
+        extract(db, *sub[:2], config, progress)
         seconds["features"] = time.perf_counter() - t0
-        _log.info("triangulate: features of %d frames in %.2f s", len(frames), seconds["features"])
+        _log.info("triangulate: features of %d of %d frames in %.2f s", len(used), len(frames),
+                  seconds["features"])
         t0 = time.perf_counter()
-        mode = match(db, len(frames), config, progress)
+        mode = match(db, len(used), config, progress)
         seconds["matching"] = time.perf_counter() - t0
         _log.info("triangulate: %s matching in %.2f s", mode, seconds["matching"])
         t0 = time.perf_counter()
         if progress:
             progress("triangulation", 0, 1)
-        rec, ids = known_reconstruction(db, frames, intrinsics, c2w)
+        rec, ids = known_reconstruction(db, *sub)
         out = pycolmap.triangulate_points(rec, db, frames[0].parent, model_dir, clear_points=True,
                                           options=_pipeline_options(config), refine_intrinsics=False)
-        _check_fixed(out, ids, c2w)
+        _check_fixed(out, ids, sub[2])
+        if len(used) < len(frames):
+            _add_unused_cameras(out, frames, intrinsics, c2w, used)
+            out.write(model_dir)
         seconds["triangulation"] = time.perf_counter() - t0
         if progress:
             progress("triangulation", 1, 1)
@@ -311,7 +349,7 @@ def triangulate(frames: Sequence[Path], intrinsics: Sequence[Intrinsics], c2w: n
         _log.info("triangulate: %d points (%.3f px) in %.2f s", len(xyz),
                   float(err.mean()) if len(err) else float("nan"), seconds["triangulation"])
         if len(xyz) < config.min_points:
-            raise _too_few(db, len(xyz), len(frames), config)
+            raise _too_few(db, len(xyz), len(used), config)
     except BaseException:
         shutil.rmtree(model_dir, ignore_errors=True)  # no half or failed model is left
         with contextlib.suppress(OSError):

@@ -22,7 +22,7 @@ from cloudstudio.io.importer import import_dataset, load_any
 from cloudstudio.io.ply import read_points_ply
 from cloudstudio.io.project import Project
 from cloudstudio.io.scenefile import load_scene
-from cloudstudio.io.triangulate import TooFewPointsError, TriangulationConfig, _runs, triangulate
+from cloudstudio.io.triangulate import TooFewPointsError, TriangulationConfig, _runs, _subset, triangulate
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +104,21 @@ def test_sequential_matching_also_triangulates(room, tmp_path) -> None:
     assert tri.matching == "sequential" and len(tri.points) >= 100
     assert np.median(_depth_errors(tri.points.astype(np.float64), room, scene)) < 0.02
     assert (tmp_path / "sparse" / "0" / "points3D.bin").is_file()
+
+
+def test_a_subset_of_frames_is_triangulated_and_the_model_holds_every_camera(room, tmp_path) -> None:
+    import pycolmap
+    scene = load_any(room / "transforms-nopoints.json")
+    tri = triangulate(scene.image_paths, scene.intrinsics, scene.c2w, tmp_path,
+                      TriangulationConfig(max_images=7))  # frames 0 2 4 5 7 9 11
+    assert len(tri.points) >= 100
+    assert np.median(_depth_errors(tri.points.astype(np.float64), room, scene)) < 0.02
+    rec = pycolmap.Reconstruction(str(tri.model_dir))
+    assert rec.num_reg_images() == 12 and rec.num_cameras() == 1
+    for k, p in enumerate(scene.image_paths):
+        np.testing.assert_allclose(rec.find_image_with_name(p.name).projection_center(),
+                                   scene.c2w[k, :3, 3], rtol=0, atol=1e-12)
+    assert _subset(5, 3) == [0, 2, 4] and _subset(3, 5) == [0, 1, 2]
 
 
 def test_a_colmap_model_with_empty_points3d_gets_points(room, tmp_path) -> None:
