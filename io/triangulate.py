@@ -289,6 +289,33 @@ def _points_of(rec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return xyz, rgb, err, tracks
 
 
+def _checked(frames, intrinsics, c2w) -> tuple[list[Path], np.ndarray]:
+    frames = [Path(f) for f in frames]
+    c2w = np.asarray(c2w, np.float64).reshape(-1, 4, 4)
+    if not (len(frames) == len(intrinsics) == len(c2w)) or len(frames) < 2:
+        raise ValueError(f"need N >= 2 frames, intrinsics and poses alike, got {len(frames)}, "
+                         f"{len(intrinsics)}, {len(c2w)}")
+    if len({f.parent for f in frames}) != 1 or len({f.name for f in frames}) != len(frames):
+        raise ValueError("frames must be distinct files of one folder")
+    return frames, c2w
+
+
+def _triangulate_fixed(db: Path, frames: list[Path], intrinsics: Sequence[Intrinsics],
+                       c2w: np.ndarray, used: list[int], model_dir: Path, config: TriangulationConfig):
+    """pycolmap.triangulate_points on the known cameras of frames `used` (features and matches
+    in `db`); checks that no camera moved, adds the unused ones and writes the model."""
+    import pycolmap
+    rec, ids = known_reconstruction(db, [frames[k] for k in used], [intrinsics[k] for k in used],
+                                    c2w[used])
+    out = pycolmap.triangulate_points(rec, db, frames[0].parent, model_dir, clear_points=True,
+                                      options=_pipeline_options(config), refine_intrinsics=False)
+    _check_fixed(out, ids, c2w[used])
+    if len(used) < len(frames):
+        _add_unused_cameras(out, frames, intrinsics, c2w, used)
+        out.write(model_dir)
+    return out
+
+
 def triangulate(frames: Sequence[Path], intrinsics: Sequence[Intrinsics], c2w: np.ndarray,
                 work_dir: Path, config: TriangulationConfig | None = None,
                 progress: StageProgress | None = None, keep_database: bool = False) -> Triangulation:
@@ -305,13 +332,7 @@ def triangulate(frames: Sequence[Path], intrinsics: Sequence[Intrinsics], c2w: n
     """
     import pycolmap
     config = config or TriangulationConfig()
-    frames = [Path(f) for f in frames]
-    c2w = np.asarray(c2w, np.float64).reshape(-1, 4, 4)
-    if not (len(frames) == len(intrinsics) == len(c2w)) or len(frames) < 2:
-        raise ValueError(f"need N >= 2 frames, intrinsics and poses alike, got {len(frames)}, "
-                         f"{len(intrinsics)}, {len(c2w)}")
-    if len({f.parent for f in frames}) != 1 or len({f.name for f in frames}) != len(frames):
-        raise ValueError("frames must be distinct files of one folder")
+    frames, c2w = _checked(frames, intrinsics, c2w)
     pycolmap.logging.minloglevel = 2  # warnings and errors only; our own log says what happens
     pycolmap.set_random_seed(config.seed)
     work_dir = Path(work_dir)
@@ -321,10 +342,9 @@ def triangulate(frames: Sequence[Path], intrinsics: Sequence[Intrinsics], c2w: n
     db.unlink(missing_ok=True)
     seconds: dict[str, float] = {}
     used = _subset(len(frames), config.max_images)
-    sub = ([frames[k] for k in used], [intrinsics[k] for k in used], c2w[used])
     try:
         t0 = time.perf_counter()
-        extract(db, *sub[:2], config, progress)
+        extract(db, [frames[k] for k in used], [intrinsics[k] for k in used], config, progress)
         seconds["features"] = time.perf_counter() - t0
         _log.info("triangulate: features of %d of %d frames in %.2f s", len(used), len(frames),
                   seconds["features"])
@@ -335,13 +355,7 @@ def triangulate(frames: Sequence[Path], intrinsics: Sequence[Intrinsics], c2w: n
         t0 = time.perf_counter()
         if progress:
             progress("triangulation", 0, 1)
-        rec, ids = known_reconstruction(db, *sub)
-        out = pycolmap.triangulate_points(rec, db, frames[0].parent, model_dir, clear_points=True,
-                                          options=_pipeline_options(config), refine_intrinsics=False)
-        _check_fixed(out, ids, sub[2])
-        if len(used) < len(frames):
-            _add_unused_cameras(out, frames, intrinsics, c2w, used)
-            out.write(model_dir)
+        out = _triangulate_fixed(db, frames, intrinsics, c2w, used, model_dir, config)
         seconds["triangulation"] = time.perf_counter() - t0
         if progress:
             progress("triangulation", 1, 1)
