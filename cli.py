@@ -102,8 +102,12 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def _cmd_import(args: argparse.Namespace) -> int:
     from cloudstudio.io.importer import import_dataset
-    out = import_dataset(Path(args.source), Path(args.out), Path(args.images) if args.images else None,
-                         overwrite=args.overwrite)
+    bars = StageBars(not getattr(args, "quiet", False))
+    try:
+        out = import_dataset(Path(args.source), Path(args.out), Path(args.images) if args.images else None,
+                             overwrite=args.overwrite, triangulate=args.triangulate, progress=bars)
+    finally:
+        bars.close()
     print(f"Imported {args.source} into the project {out}")
     return 0
 
@@ -158,11 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("import", help="project from a transforms.json, COLMAP model or LLFF poses",
                        description="Make a project from posed images another tool produced "
                        "(nerfstudio / instant-ngp transforms.json, a COLMAP sparse model folder, or "
-                       "LLFF poses_bounds.npy). No SfM is run.")
+                       "LLFF poses_bounds.npy). Its cameras are kept as they are; when it has no sparse points, they are "
+                       "triangulated from those cameras (pycolmap) for depth-supervised training.")
     p.add_argument("source", help="transforms.json (or its folder), COLMAP sparse/0 folder, poses_bounds.npy")
     p.add_argument("-o", "--out", required=True, help="project folder to create")
     p.add_argument("--images", help="image folder for COLMAP/LLFF (default: the usual place beside it)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing project")
+    tri = p.add_mutually_exclusive_group()
+    tri.add_argument("--triangulate", dest="triangulate", action="store_const", const=True, default=None,
+                     help="a dataset without sparse points must get them from its cameras (an error if too "
+                     "few result); by default they are triangulated when missing and a failure only warns")
+    tri.add_argument("--no-triangulate", dest="triangulate", action="store_const", const=False,
+                     help="never triangulate sparse points (training then has no depth supervision)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_import)
 
     p = sub.add_parser("cameras", help="export a project's cameras (transforms.json or COLMAP)")

@@ -36,8 +36,8 @@ def add_parsers(sub) -> None:
                    help="model preset (default: cpu-fast when training on a CPU, nerfacto with CUDA; "
                    "a resumed run keeps its own)")
     p.add_argument("--method", choices=METHODS, default=None,
-                   help="nerfacto (default) or depth-nerfacto (sparse SfM depth as extra supervision); "
-                   "a resumed run keeps its own")
+                   help="depth-nerfacto (sparse SfM points as depth supervision; the default when the project "
+                   "has them) or nerfacto (the default without points); a resumed run keeps its own")
     p.add_argument("--minutes", type=float, default=None, help="training-time budget in minutes (total)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (total)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="default auto")

@@ -43,18 +43,38 @@ def saved_config(model_dir: Path):
     return TrainConfig.from_json(path.read_text(encoding="utf-8"), str(path))
 
 
+MIN_DEPTH_POINTS = 100  # fewer sparse points than this: no depth supervision
+
+
+def default_method(project: Path) -> str:
+    """depth-nerfacto when the project has sparse points to supervise depth with (ingest's SfM
+    points, a dataset's own, or points triangulated on import), else nerfacto. Measured at 600
+    cpu-fast steps: +2.4 to +3.0 dB held-out PSNR and depth within 5 % of the truth on 97-98 %
+    of the pixels instead of 77-83 % (nerf/config.py DEPTH_NERFACTO_LOSS_MULT)."""
+    from cloudstudio.io.errors import UserError
+    from cloudstudio.nerf.data import load_project_scene
+
+    try:
+        points = load_project_scene(project).points
+    except (UserError, OSError, ValueError):
+        return "nerfacto"  # the trainer reports what is wrong with the project itself
+    return "depth-nerfacto" if points is not None and len(points) >= MIN_DEPTH_POINTS else "nerfacto"
+
+
 def resume_or_preset(model_dir: Path, preset: str | None = None, method: str | None = None,
                      device: str = "auto"):
     """-> (TrainConfig, saved: bool): the saved config of the model in ``model_dir`` (a resumed
     run keeps its own preset and method), else a new one for ``preset`` (None:
-    ``default_preset(device)``) and ``method`` (None: nerfacto). The caller applies its own
-    overrides (budget, device, ...) and checks a clash with the saved preset if it must."""
+    ``default_preset(device)``) and ``method`` (None: ``default_method`` of the project that
+    holds ``model_dir``). The caller applies its own overrides (budget, device, ...) and checks
+    a clash with the saved preset if it must."""
     from cloudstudio.nerf.trainer import TrainConfig
 
     cfg = saved_config(model_dir)
     if cfg is not None:
         return cfg, True
-    return TrainConfig.for_preset(preset or default_preset(device), method or "nerfacto"), False
+    method = method or default_method(Path(model_dir).parent)
+    return TrainConfig.for_preset(preset or default_preset(device), method), False
 
 
 def discard_model(project: Path) -> None:

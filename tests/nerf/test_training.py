@@ -65,3 +65,39 @@ def test_run_record_and_speeds() -> None:
                                      "mean_seconds_per_step": 0.2}
     trainer.step_seconds = trainer.step_seconds[:WARMUP_STEPS]
     assert speed_record(trainer) == {}
+
+
+def test_the_method_defaults_to_depth_supervision_where_there_are_points(tmp_path: Path) -> None:
+    import json
+
+    import numpy as np
+    from PIL import Image
+    from cloudstudio.nerf.training import MIN_DEPTH_POINTS, default_method
+
+    def dataset(folder: Path, n_points: int) -> Path:
+        (folder / "images").mkdir(parents=True)
+        frames = []
+        for i in range(3):
+            Image.fromarray(np.full((24, 32, 3), 40 * i, np.uint8)).save(folder / "images" / f"{i}.png")
+            c2w = np.eye(4)
+            c2w[0, 3] = 0.1 * i
+            frames.append({"file_path": f"images/{i}.png", "transform_matrix": c2w.tolist()})
+        doc = {"w": 32, "h": 24, "fl_x": 30.0, "fl_y": 30.0, "cx": 16.0, "cy": 12.0, "frames": frames}
+        if n_points:
+            pts = np.random.default_rng(0).uniform(-1, 1, (n_points, 3))
+            lines = ["ply", "format ascii 1.0", f"element vertex {n_points}", "property float x",
+                     "property float y", "property float z", "end_header"] + [" ".join(map(str, p)) for p in pts]
+            (folder / "points.ply").write_text("\n".join(lines) + "\n")
+            doc["ply_file_path"] = "points.ply"
+        (folder / "transforms.json").write_text(json.dumps(doc))
+        return folder
+
+    with_points = dataset(tmp_path / "a", MIN_DEPTH_POINTS)
+    few_points = dataset(tmp_path / "b", MIN_DEPTH_POINTS - 1)
+    no_points = dataset(tmp_path / "c", 0)
+    assert default_method(with_points) == "depth-nerfacto"
+    assert default_method(few_points) == default_method(no_points) == "nerfacto"
+    assert default_method(tmp_path / "nowhere") == "nerfacto"  # the trainer reports the bad project
+    cfg, saved = resume_or_preset(with_points / "model", "cpu-fast", None, "cpu")
+    assert not saved and cfg.method == "depth-nerfacto" and cfg.model.losses.depth_loss_mult > 0
+    assert resume_or_preset(with_points / "model", "cpu-fast", "nerfacto", "cpu")[0].method == "nerfacto"
