@@ -18,6 +18,7 @@ render: depth is written as a 16-bit PNG holding the distance along the ray in c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import sys
@@ -76,6 +77,12 @@ def _train_config(args: argparse.Namespace, model_dir: Path):
     from cloudstudio.io.errors import InputError
     from cloudstudio.nerf.training import resume_or_preset
 
+    for name, low, high in (("image_scale", 0.0, 4.0), ("minutes", 0.0, None), ("max_steps", 0, None)):
+        value = getattr(args, name, None)
+        if value is not None and (not value > low or (high is not None and value > high)):
+            flag = "--" + name.replace("_", "-")
+            raise InputError(f"{flag} {value} is out of range.",
+                             f"Use a value above {low:g}" + (f" and at most {high:g}." if high else "."))
     cfg, saved = resume_or_preset(model_dir, args.preset, getattr(args, "method", None), args.device or "auto")
     if saved:
         if args.preset is not None and args.preset != cfg.preset:
@@ -165,20 +172,67 @@ def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from cloudstudio.nerf.trainer import (
-        StopReason,
-        TrainControl,
-        TrainingDiverged,
-    )
-    from cloudstudio.nerf.training import build_trainer, discard_model, train_stage
+    from cloudstudio.nerf.trainer import TrainControl
+    from cloudstudio.nerf.training import build_trainer
 
     project = Path(args.project)
     model_dir = project / "model"
-    if args.fresh:
-        discard_model(project)
-    cfg = _train_config(args, model_dir)
+    # --fresh: everything is checked (config, project, images) before the old model moves aside,
+    # and it comes back unless the new run saves a checkpoint of its own
+    _put_back_killed_fresh_start(project)
+    cfg = _train_config(args, project / "model.new" if args.fresh else model_dir)
     trainer = build_trainer(project, cfg, TrainControl(), recalibrate=getattr(args, "calibrate", False),
                             report=lambda text: print(text, file=sys.stderr))
+    with _old_model_aside(project, args.fresh):
+        return _train(args, project, model_dir, cfg, trainer)
+
+
+@contextlib.contextmanager
+def _old_model_aside(project: Path, fresh: bool):
+    """With ``fresh``: PROJECT/model moves to PROJECT/model.previous for the run; afterwards it is
+    deleted if the new run saved a checkpoint, else put back (a failed, cancelled or killed
+    fresh start never loses the last good model; a leftover model.previous from a kill is put
+    back by the next run)."""
+    from cloudstudio.nerf import checkpoint as ckpt
+    from cloudstudio.nerf.training import discard_model
+
+    model_dir, previous = project / "model", project / "model.previous"
+    if not fresh or not model_dir.exists():
+        yield
+        return
+    if previous.exists():
+        import shutil
+        shutil.rmtree(previous)
+    model_dir.rename(previous)
+    try:
+        yield
+    finally:
+        if ckpt.has_checkpoint(model_dir):
+            import shutil
+            shutil.rmtree(previous, ignore_errors=True)
+        else:
+            discard_model(project)
+            previous.rename(model_dir)
+            print(f"The new run saved no checkpoint: the previous model is back in {model_dir}.", file=sys.stderr)
+
+
+def _put_back_killed_fresh_start(project: Path) -> None:
+    """A fresh start killed before its first save left PROJECT/model.previous: put it back."""
+    from cloudstudio.nerf import checkpoint as ckpt
+    from cloudstudio.nerf.training import discard_model
+
+    model_dir, previous = project / "model", project / "model.previous"
+    if previous.is_dir() and not ckpt.has_checkpoint(model_dir):
+        discard_model(project)
+        previous.rename(model_dir)
+        print(f"An interrupted fresh start had set the previous model aside: it is back in {model_dir}.",
+              file=sys.stderr)
+
+
+def _train(args, project: Path, model_dir: Path, cfg, trainer) -> int:
+    from cloudstudio.nerf.trainer import StopReason, TrainingDiverged
+    from cloudstudio.nerf.training import train_stage
+
     resumed = trainer.resume()
     print(f"{'Resuming at step ' + str(trainer.step_count) if resumed else 'Starting'}: preset {cfg.preset}, "
           f"method {cfg.method}, scene fit {trainer.fit.reasons or 'nerfacto defaults'}, "
