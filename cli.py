@@ -114,6 +114,9 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 def _cmd_cameras(args: argparse.Namespace) -> int:
     from cloudstudio.io.importer import export_cameras
+    from cloudstudio.io.project import check_output_file
+    if args.format == "transforms":
+        check_output_file(Path(args.out), args.force, Path(args.project))
     dest = export_cameras(Path(args.project), Path(args.out), args.format)
     print(f"Wrote the cameras of {args.project} to {dest}")
     return 0
@@ -181,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("project", help="project folder")
     p.add_argument("-o", "--out", required=True, help="transforms.json path, or a new folder for COLMAP")
     p.add_argument("--format", choices=("transforms", "colmap"), default="transforms")
+    p.add_argument("--force", action="store_true", help="replace an existing transforms.json (never the project's own files)")
     p.set_defaults(func=_cmd_cameras)
 
     p = sub.add_parser("demo", help="the built-in demo room: cameras, a trained field, exports (no input needed)",

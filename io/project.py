@@ -268,3 +268,34 @@ def check_output_folder(out: Path | str, sources: Iterable[Path | str], overwrit
                                "untouched.", "Choose a new or empty output folder, or delete "
                                f"'{out}' yourself if you no longer need what it holds.")
     return True
+
+
+PROJECT_OWN = (PROJECT_FILE, "frames", "sfm", "model", "labels", "logs")  # what no export may replace
+
+
+def check_output_file(out: Path | str, force: bool = False, project: Path | str | None = None) -> Path:
+    """Decide whether a command may write the file `out` (cameras, render, export -o) -> out.
+
+    Raises OverwriteRefused, before anything is written, when `out` exists and `force` is not
+    given, when it exists and is not a regular file (a folder, a device), and always (even with
+    `force`) when it is one of `project`'s own files: its project.json or anything under
+    frames/, sfm/, model/, labels/ or logs/ (symlinks followed). The parent folder is created
+    elsewhere (the writer's atomic write); a missing parent is fine here."""
+    out = Path(out)
+    real = Path(os.path.realpath(os.path.expanduser(str(out))))
+    if project is not None:
+        root = Path(os.path.realpath(project))
+        for name in PROJECT_OWN:
+            own = root / name
+            if real == own or own in real.parents:
+                raise OverwriteRefused(f"'{out}' is the project's own {name}; writing there would damage the "
+                                       "project, so nothing was written.",
+                                       f"Choose a file outside {root / name} (for example in {root / 'exports'}).")
+    if not os.path.lexists(out):
+        return out
+    if not out.is_file():
+        raise OverwriteRefused(f"'{out}' exists and is not a file; it was left untouched.", "Choose another output file.")
+    if not force:
+        raise OverwriteRefused(f"'{out}' already exists; it was left untouched.",
+                               "Choose another output file, or pass --force to replace it.")
+    return out

@@ -67,6 +67,7 @@ def add_parsers(sub) -> None:
     p.add_argument("-o", "--out", required=True, help="output image (.png; .npy for raw depth)")
     p.add_argument("--what", choices=("rgb", "depth", "accumulation"), default="rgb")
     p.add_argument("--scale", type=float, default=1.0, help="resolution factor (0.5 = half size)")
+    p.add_argument("--force", action="store_true", help="replace an existing output file (never the project's own files)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.set_defaults(func=cmd_render)
 
@@ -302,9 +303,12 @@ def cmd_render(args: argparse.Namespace) -> int:
     from cloudstudio.io.errors import InputError
     from cloudstudio.nerf.render_api import TrainedModel, render_view
 
-    if not args.scale > 0:
-        raise InputError(f"--scale must be positive, got {args.scale}.", "Use e.g. --scale 0.5 for half size.")
+    if not 0 < args.scale <= 4:
+        raise InputError(f"--scale must be above 0 and at most 4, got {args.scale}.",
+                         "Use e.g. --scale 0.5 for half size, 2 for double.")
     project, out = Path(args.project), Path(args.out)
+    from cloudstudio.io.project import check_output_file
+    check_output_file(out, getattr(args, "force", False), project)
     intr, c2w = _camera(args, project)
     tm = TrainedModel.load(project / "model", args.device)
     if args.scale != 1.0:

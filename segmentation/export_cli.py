@@ -9,6 +9,7 @@ labels, hence segmentation/). Heavy imports happen inside the functions (`--help
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_parsers(sub) -> None:
@@ -33,6 +34,9 @@ def add_parsers(sub) -> None:
                    help="render resolution factor (default: what the voxel size needs, at most 0.5)")
     p.add_argument("--voxel", type=float, default=None, help="voxel size in capture units (default: from extent)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=d.device)
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing -o file (never the project's own files; the default files in "
+                   "PROJECT/exports/ are always replaced)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_export)
 
@@ -53,6 +57,9 @@ def cmd_export(args: argparse.Namespace) -> int:
                          "Leave it out to take it from the scene's extent.")
     if args.views is not None and args.views < 0:
         raise InputError(f"--views {args.views} is negative.", "Give a number of views, or 0 for all of them.")
+    if args.out is not None:
+        from cloudstudio.io.project import check_output_file
+        check_output_file(Path(args.out), args.force, Path(args.project))
     settings = ExportSettings(views=args.views or None, scale=args.scale, voxel=args.voxel, device=args.device)
     from cloudstudio.io.progress_bars import StageBars
     bars = StageBars(not args.quiet)

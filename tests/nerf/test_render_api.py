@@ -135,11 +135,18 @@ def test_cli_render_pose_file_equals_the_view_it_copies(trained, tmp_path) -> No
     assert _cli(["render", str(root), "--view", "5", "--scale", "0.25", "-o", str(b), "--what", "accumulation"]) == 0
     assert np.asarray(Image.open(a)).shape == (12, 16)
     np.testing.assert_array_equal(np.asarray(Image.open(a)), np.asarray(Image.open(b)))
+    with pytest.raises(InputError, match="already exists"):  # a's PNG stays (no --force)
+        _cli(["render", str(root), "--view", "5", "-o", str(a)])
+    assert _cli(["render", str(root), "--view", "5", "--scale", "0.25", "-o", str(a), "--force"]) == 0
+    c = tmp_path / "c.png"
     pose.write_text('{"c2w": [1, 2]}')
     with pytest.raises(InputError, match="pose file"):
-        _cli(["render", str(root), "--pose", str(pose), "-o", str(a)])
+        _cli(["render", str(root), "--pose", str(pose), "-o", str(c)])
     with pytest.raises(InputError, match="--view 99"):
-        _cli(["render", str(root), "--view", "99", "-o", str(a)])
+        _cli(["render", str(root), "--view", "99", "-o", str(c)])
+    with pytest.raises(InputError, match="at most 4"):
+        _cli(["render", str(root), "--view", "5", "--scale", "30", "-o", str(c)])
+    assert not c.exists()
 
 
 def test_cli_train_resumes_a_project_records_the_stage_and_refuses_another_preset(trained, tmp_path) -> None:

@@ -165,3 +165,14 @@ def test_out_of_range_export_settings_are_refused_before_any_work(project, flags
     with pytest.raises(InputError, match=what):
         _run(root, *flags, "-q")
     assert rendered == [] and not (root / "exports").exists()
+
+
+def test_an_existing_output_file_needs_force_and_the_project_is_never_written(project) -> None:
+    root, rendered = project
+    mine = root.parent / "mine.ply"
+    mine.write_bytes(b"the user's scan")
+    with pytest.raises(InputError, match="--force"):
+        _run(root, "-o", mine, "-q")
+    with pytest.raises(InputError, match="project's own"):
+        _run(root, "-o", root / "labels" / "points.ply", "--force", "-q")
+    assert mine.read_bytes() == b"the user's scan" and rendered == []
