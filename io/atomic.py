@@ -4,6 +4,11 @@ Files are written to a temporary sibling, flushed to disk and renamed over the t
 (`os.replace` is atomic on one filesystem). Folders are built under a temporary sibling name and
 renamed into place when complete (:func:`atomic_dir`). Thread affinity: any thread; two writers
 racing on the same target end with one complete version, never a mix.
+
+Leftovers of a killed writer (``.NAME.PID.*.tmp`` files, ``.NAME.partial-PID-*`` folders,
+``.NAME.old-PID`` folders: every temporary name carries its writer's PID) are cleaned by the next
+write of the same target (:func:`clean_stale`) once that PID is gone; an ``old`` folder whose
+target is missing (killed between the two renames) is put back instead of deleted.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -27,13 +33,52 @@ def _read_umask() -> int:
 _UMASK = _read_umask()
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # someone else's live process (or not a PID we can judge): leave it
+    return True
+
+
+def clean_stale(target: Path | str) -> list[Path]:
+    """Remove (or, for an orphaned ``old`` folder, restore) the temporary siblings of `target`
+    that a killed writer left (module docstring); -> what was removed or restored."""
+    target = Path(target)
+    pattern = re.compile(rf"\.{re.escape(target.name)}\.(?:(\d+)\..*\.tmp|partial-(\d+)-.*|old-(\d+))")
+    done = []
+    try:
+        names = [p for p in target.parent.iterdir() if p.name.startswith(f".{target.name}.")]
+    except OSError:
+        return done
+    for p in names:
+        m = pattern.fullmatch(p.name)
+        if m is None:
+            continue
+        pid = int(next(g for g in m.groups() if g is not None))
+        if pid == os.getpid() or _pid_alive(pid):
+            continue
+        with contextlib.suppress(OSError):
+            if m.group(3) is not None and not os.path.lexists(target):
+                os.replace(p, target)  # killed between moving the old one aside and the new one in
+            elif p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            done.append(p)
+    return done
+
+
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
     """Write `data` to `path` atomically (temp file in the same folder + fsync + rename).
 
     The file gets the usual permissions (0666 minus the umask), not mkstemp's private 0600.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    clean_stale(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
@@ -67,9 +112,10 @@ def atomic_dir(target: Path | str, replace: bool = False) -> Iterator[Path]:
     work starts.
     """
     target = Path(target)
+    clean_stale(target)
     if target.exists() and not replace:
         raise FileExistsError(str(target))
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-{os.getpid()}-", dir=target.parent))
     try:
         yield tmp
     except BaseException:
