@@ -361,9 +361,9 @@ async def _mailbox_role(a) -> int:
 
 
 def _transport(a):
-    from cloudstudio.editor.session.cli_commands import _ice_servers
+    from cloudstudio.editor.session.transport import ice_servers
     from cloudstudio.editor.session.transport import TransportConfig
-    return TransportConfig(ice_servers=_ice_servers(a.ice), host_addresses=(a.address,),
+    return TransportConfig(ice_servers=ice_servers(a.ice), host_addresses=(a.address,),
                            open_timeout_s=10.0, relay_grace_s=a.relay_grace)
 
 

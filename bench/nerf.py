@@ -110,7 +110,7 @@ def add_parser(bench_subparsers) -> None:
                    help="also run nerfstudio 1.1.5's nerfacto on the same data (bench/install_nerfstudio.sh)")
     p.add_argument("--ns-minutes", type=float, default=None, help="nerfstudio's budget (default --minutes)")
     p.add_argument("--ns-max-steps", type=int, default=None, help="also stop nerfstudio after this many steps")
-    p.add_argument("--ns-env", default=None, help="nerfstudio's venv (default $CLOUDSTUDIO_NS_ENV or /work/nsenv)")
+    p.add_argument("--ns-env", default=None, help="nerfstudio's venv (default $CLOUDSTUDIO_NS_ENV, else nsenv beside the checkout)")
     p.add_argument("--ns-result", default=None, help="reuse nerfstudio's run: the nerfstudio block of an earlier "
                    "result JSON, or a kept run folder (WORK/nerfstudio/run), measured again")
     p.add_argument("--ns-full-views", type=int, default=None,

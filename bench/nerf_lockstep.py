@@ -67,7 +67,7 @@ def add_parser(bench_subparsers) -> None:
     p.add_argument("--json", required=True, help="write the results here")
     p.add_argument("--work", required=True, help="working folder (batches, nerfstudio's weights and outputs)")
     p.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
-    p.add_argument("--ns-env", default=None, help="nerfstudio's venv (default $CLOUDSTUDIO_NS_ENV or /work/nsenv)")
+    p.add_argument("--ns-env", default=None, help="nerfstudio's venv (default $CLOUDSTUDIO_NS_ENV, else nsenv beside the checkout)")
     p.set_defaults(func=main)
 
 

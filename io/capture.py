@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 _UNSUPPORTED_PHOTOS = (".heic", ".heif", ".dng", ".cr2", ".nef", ".arw")
 _VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi", ".3gp")  # for hints only
-_FILM_HINT = "Film a slow walk around the scene of 10-30 s, keeping it in view."
+FILM_HINT = "Film a slow walk around the scene of 10-30 s, keeping it in view."
 Progress = Callable[[int, int, str], None]
 
 
@@ -305,7 +305,7 @@ def _probe_images(folder: Path, cfg: CaptureConfig) -> SourceInfo:
         raise InputError(
             f"The folder '{folder}' has {len(readable)} readable photo(s); 3D needs at least "
             f"{cfg.min_images}" + (f" (unreadable: {', '.join(bad)})." if bad else "."),
-            f"Add more overlapping photos of the scene (20-100 work best). {_FILM_HINT}")
+            f"Add more overlapping photos of the scene (20-100 work best). {FILM_HINT}")
     warnings = [_skipped_warning(folder, bad)] if bad else []
     return SourceInfo(path=folder, kind="images", n_frames=len(readable), fps=0.0,
                       width=sizes[0][0], height=sizes[0][1], codec="+".join(sorted(formats)),

@@ -259,7 +259,7 @@ def _too_short(path: Path, n: int, n_header: int, cfg: "C.CaptureConfig") -> Inp
         return InputError(f"'{path}' is truncated: only {n} of its {n_header} frames can be "
                           "decoded.", "Copy the complete video from the camera again.")
     return InputError(f"'{path}' has {n} frame(s); 3D needs a moving camera and at least "
-                      f"{cfg.min_video_frames} frames.", C._FILM_HINT)
+                      f"{cfg.min_video_frames} frames.", C.FILM_HINT)
 
 
 def probe_video(path: Path, cfg: "C.CaptureConfig") -> "C.SourceInfo":
@@ -377,7 +377,7 @@ def extract_video(info: "C.SourceInfo", out: Path, cfg: "C.CaptureConfig",
     if len(keys) < cfg.min_images:
         raise InputError(f"The camera hardly moves in '{info.path}': only {len(keys)} distinct "
                          f"view(s) in {decoded} frames; 3D needs views from several places.",
-                         C._FILM_HINT)
+                         C.FILM_HINT)
     stats["keyframes_selected"] = len(keys)
     if len(keys) > cfg.max_frames:
         keys = [keys[i] for i in thin_uniform(len(keys), cfg.max_frames)]

@@ -16,31 +16,13 @@ import asyncio
 import sys
 from pathlib import Path
 
-DEFAULT_ICE = ("stun:stun.l.google.com:19302",)
-
-
-def _ice_servers(specs: list[str] | None):
-    from urllib.parse import parse_qs, urlsplit
-    from .transport import IceServer
-    specs = list(DEFAULT_ICE) if not specs else specs
-    if specs == ["none"]:
-        return ()
-    out = []
-    for spec in specs:
-        base, _, query = spec.partition("?")
-        q = parse_qs(query)
-        if not base.startswith(("stun:", "turn:", "turns:")) or not urlsplit(base).scheme:
-            from cloudstudio.io.errors import InputError
-            raise InputError(f"--ice {spec!r} is not a stun:/turn: URL.",
-                             "Write e.g. stun:host:3478 or turn:host:3478?user=u&password=p.")
-        out.append(IceServer(base, q.get("user", [None])[0], q.get("password", [None])[0]))
-    return tuple(out)
+from .transport import DEFAULT_ICE, ice_servers  # noqa: F401  (DEFAULT_ICE: the --ice default)
 
 
 def _transport(args):
     from .transport import TransportConfig
     hosts = ("127.0.0.1",) if args.loopback else None
-    return TransportConfig(ice_servers=_ice_servers(args.ice), host_addresses=hosts)
+    return TransportConfig(ice_servers=ice_servers(args.ice), host_addresses=hosts)
 
 
 def _print_effect(e) -> None:

@@ -234,3 +234,25 @@ class PeerLink:
         if not self._lost:
             self._lost = True
             self._on_lost()
+
+
+DEFAULT_ICE = ("stun:stun.l.google.com:19302",)
+
+
+def ice_servers(specs: list[str] | None) -> tuple:
+    """--ice specs ("stun:host:port", "turn:host:port?user=u&password=p", or ["none"]) -> IceServer
+    tuple; None or [] gives DEFAULT_ICE. InputError for anything else."""
+    from urllib.parse import parse_qs, urlsplit
+    specs = list(DEFAULT_ICE) if not specs else specs
+    if specs == ["none"]:
+        return ()
+    out = []
+    for spec in specs:
+        base, _, query = spec.partition("?")
+        q = parse_qs(query)
+        if not base.startswith(("stun:", "turn:", "turns:")) or not urlsplit(base).scheme:
+            from cloudstudio.io.errors import InputError
+            raise InputError(f"--ice {spec!r} is not a stun:/turn: URL.",
+                             "Write e.g. stun:host:3478 or turn:host:3478?user=u&password=p.")
+        out.append(IceServer(base, q.get("user", [None])[0], q.get("password", [None])[0]))
+    return tuple(out)

@@ -65,9 +65,9 @@ class SessionSettings:
                              "or delete the file to use the defaults.") from exc
 
     def transport(self):
-        from cloudstudio.editor.session.cli_commands import _ice_servers
+        from cloudstudio.editor.session.transport import ice_servers
         from cloudstudio.editor.session.transport import TransportConfig
-        return TransportConfig(ice_servers=_ice_servers(list(self.ice)),
+        return TransportConfig(ice_servers=ice_servers(list(self.ice)),
                                host_addresses=("127.0.0.1",) if self.loopback else None)
 
 

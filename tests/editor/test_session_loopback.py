@@ -247,10 +247,10 @@ def test_bench_session_writes_the_keys(tmp_path: Path) -> None:
     join = parser.parse_args(["join", "7-guitar-sunset", "--out", str(tmp_path / "o"),
                               "--follow-log", "f.jsonl", "--ice", "none", "--loopback"])
     assert (join.code, join.follow_log, join.loopback) == ("7-guitar-sunset", "f.jsonl", True)
-    from cloudstudio.editor.session.cli_commands import _ice_servers
+    from cloudstudio.editor.session.transport import ice_servers
     from cloudstudio.editor.session.transport import IceServer
-    assert _ice_servers(["none"]) == ()
-    assert _ice_servers(["turn:10.0.0.1:3478?user=u&password=p"]) == (
+    assert ice_servers(["none"]) == ()
+    assert ice_servers(["turn:10.0.0.1:3478?user=u&password=p"]) == (
         IceServer("turn:10.0.0.1:3478", "u", "p"),)
     host = parser.parse_args(["host", "proj", "--mailbox", "ws://127.0.0.1:1/v1"])
     assert host.project == "proj" and host.mailbox == "ws://127.0.0.1:1/v1"

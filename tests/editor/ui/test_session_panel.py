@@ -23,7 +23,7 @@ import pytest
 from cloudstudio.editor import i18n
 from cloudstudio.editor.jobs import QueueBridge
 from cloudstudio.editor.session import codec
-from cloudstudio.editor.session.cli_commands import DEFAULT_ICE
+from cloudstudio.editor.session.transport import DEFAULT_ICE
 from cloudstudio.editor.session.machines import ShowPose
 from cloudstudio.editor.session.runtime import Invited
 from cloudstudio.editor.session.signalling import PUBLIC_MAILBOX, LocalMailbox
