@@ -299,3 +299,62 @@ def check_output_file(out: Path | str, force: bool = False, project: Path | str 
         raise OverwriteRefused(f"'{out}' already exists; it was left untouched.",
                                "Choose another output file, or pass --force to replace it.")
     return out
+
+
+LOCK_NAME = ".cloudstudio.lock"
+_HELD: dict[str, list] = {}  # realpath -> [open lock file, depth]: re-entrant within a process
+
+
+class ProjectBusy(ProjectError):
+    """Another process holds the project's lock (it is training the same project)."""
+
+
+@contextlib.contextmanager
+def project_lock(project: Path | str, what: str):
+    """Hold PROJECT's exclusive lock while `what` (e.g. "train") runs: two trainings of one
+    project would each save over the other's steps. An advisory ``fcntl.flock`` on
+    PROJECT/.cloudstudio.lock, so the OS releases it when the holder dies (kill -9 included);
+    the file names the holder (pid, what, command, host, since) for the ProjectBusy message.
+    Re-entrant within one process. Where flock does not exist (Windows) no lock is taken.
+    Thread affinity: any thread; the lock belongs to the process."""
+    root = Path(project)
+    key = os.path.realpath(root)
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    try:
+        import fcntl
+    except ImportError:  # no advisory locks on this platform
+        yield
+        return
+    path = root / LOCK_NAME
+    f = open(path, "a+", encoding="utf-8")
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "another cloudstudio process"
+        f.close()
+        raise ProjectBusy(f"The project '{root}' is busy: {holder}.",
+                          "Wait for it to finish (or stop it), then try again.") from None
+    import socket
+    import sys
+    f.seek(0)
+    f.truncate()
+    f.write(f"{what} by process {os.getpid()} ({' '.join(sys.argv[:3])[:120]}) on {socket.gethostname()} "
+            f"since {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    f.flush()
+    _HELD[key] = [f, 1]
+    try:
+        yield
+    finally:
+        _HELD[key][1] -= 1
+        if _HELD[key][1] == 0:
+            del _HELD[key]
+            with contextlib.suppress(OSError):
+                f.truncate(0)
+            f.close()  # closing releases the flock

@@ -180,11 +180,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     model_dir = project / "model"
     # --fresh: everything is checked (config, project, images) before the old model moves aside,
     # and it comes back unless the new run saves a checkpoint of its own
-    _put_back_killed_fresh_start(project)
+    from cloudstudio.io.project import project_lock
+    with project_lock(project, "train"):  # not while another run trains it
+        _put_back_killed_fresh_start(project)
     cfg = _train_config(args, project / "model.new" if args.fresh else model_dir)
     trainer = build_trainer(project, cfg, TrainControl(), recalibrate=getattr(args, "calibrate", False),
                             report=lambda text: print(text, file=sys.stderr))
-    with _old_model_aside(project, args.fresh):
+    from cloudstudio.io.project import project_lock
+    with project_lock(project, "train"), _old_model_aside(project, args.fresh):
         return _train(args, project, model_dir, cfg, trainer)
 
 

@@ -108,13 +108,14 @@ def train_stage(project: Path, trainer, cfg, resumed: bool, who: str = "train"):
     """The project's "train" stage record and log around a training run (`cloudstudio train`, the
     demo, the editor's training process): logs the config at the start and every held-out
     evaluation, yields the record dict to fill. A bare dataset folder (transforms.json, no
-    project.json) gets a plain dict and no log."""
-    from cloudstudio.io.project import PROJECT_FILE, Project
+    project.json) gets a plain dict and no log. The project's lock (io.project.project_lock) is
+    held throughout: a second training of the same project is refused, naming this one."""
+    from cloudstudio.io.project import PROJECT_FILE, Project, project_lock
     from cloudstudio.nerf.trainer import CallbackPoint
     proj = Project.open(project) if (Path(project) / PROJECT_FILE).is_file() else None
     stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
     try:
-        with stage as record:
+        with project_lock(project, who), stage as record:
             if proj is not None:
                 log = proj.logger()
                 log.info("%s: resumed=%s at step %d, config %s", who, resumed, trainer.step_count,

@@ -62,3 +62,22 @@ def test_a_killed_fresh_start_is_put_back_by_the_next_run(dataset) -> None:
     assert main(["train", str(dataset), "-q", "--max-steps", "1"]) == 2
     assert (dataset / "model" / ckpt.CHECKPOINT_NAME).read_bytes() == b"the last good model"
     assert not (dataset / "model.previous").exists()
+
+
+def test_a_second_training_of_the_same_project_is_refused(dataset, capsys) -> None:
+    import subprocess
+    import sys
+
+    hold = ("import sys, time\nfrom cloudstudio.io.project import project_lock\n"
+            "with project_lock(sys.argv[1], 'train'):\n    print('held', flush=True)\n    time.sleep(60)\n")
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(dataset)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = sorted(p.name for p in dataset.iterdir())
+        assert main(["train", str(dataset), "--fresh", "-q", "--max-steps", "2"]) == 2
+        assert f"busy: train by process {holder.pid}" in capsys.readouterr().err
+        assert sorted(p.name for p in dataset.iterdir()) == before  # the model was not set aside
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
