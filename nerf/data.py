@@ -115,11 +115,26 @@ def sparse_depth_pixels(points: np.ndarray, intr: Intrinsics, c2w: np.ndarray, b
     return pix[first], dist[first]
 
 
+def _to_rgb8(im):
+    """A PIL image as 8-bit RGB. 16-bit greyscale ("I;16*", "I") is scaled by 1/257 first: PIL's
+    convert("RGB") clips such values at 255, so a 16-bit PNG would train as white. (PIL opens
+    16-bit RGB PNGs already reduced to 8 bits.)"""
+    from PIL import Image
+    if im.mode.startswith("I;16") or im.mode == "I":
+        a = np.asarray(im, dtype=np.float64) / 257.0
+        im = Image.fromarray(np.clip(np.round(a), 0, 255).astype(np.uint8), "L")
+    elif im.mode == "F":
+        a = np.asarray(im, dtype=np.float64)
+        a = a * 255.0 if a.size and np.nanmax(a) <= 1.0 else a
+        im = Image.fromarray(np.clip(np.round(np.nan_to_num(a)), 0, 255).astype(np.uint8), "L")
+    return im.convert("RGB")
+
+
 def _read_rgb(path: Path, size: tuple[int, int] | None) -> np.ndarray:
     from PIL import Image
     try:
         with Image.open(path) as im:
-            im = im.convert("RGB")
+            im = _to_rgb8(im)
             if size is not None and im.size != size:
                 im = im.resize(size, Image.BILINEAR)
             return np.asarray(im, dtype=np.uint8)

@@ -99,3 +99,19 @@ def test_a_folder_without_cameras_is_a_user_error(tmp_path) -> None:
     with pytest.raises(InputError, match="no images"):
         RayDataset(SceneData([tmp_path / "a.png"], [Intrinsics(4, 3, 3.0, 3.0, 2.0, 1.5)], np.eye(4)[None]),
                    [], np.eye(4))
+
+
+def test_a_16_bit_png_trains_as_its_grey_not_as_white(tmp_path) -> None:
+    """PIL's convert("RGB") clips 16-bit values at 255; the loader scales them to 8 bits."""
+    from PIL import Image
+    from cloudstudio.nerf.data import _read_rgb
+
+    grey16 = np.full((6, 8), 32768, np.uint16)  # mid-grey in 16 bits
+    grey16[0, 0], grey16[0, 1] = 0, 65535
+    Image.fromarray(grey16).save(tmp_path / "g16.png")
+    with Image.open(tmp_path / "g16.png") as im:
+        assert im.mode.startswith("I")  # the case this guards: PIL opens it as 16/32-bit integers
+    rgb = _read_rgb(tmp_path / "g16.png", None)
+    assert rgb.shape == (6, 8, 3) and rgb.dtype == np.uint8
+    assert rgb[3, 3].tolist() == [128, 128, 128] and rgb[0, 0].tolist() == [0, 0, 0]
+    assert rgb[0, 1].tolist() == [255, 255, 255]
