@@ -152,7 +152,8 @@ class Project:
     def stage(self, name: str) -> Iterator[dict[str, Any]]:
         """Run one pipeline stage: log its start, timing and any error; record it in project.json.
 
-        Yields a dict the stage fills with its own figures (saved under stages[name]).
+        Yields a dict the stage fills with its own figures (saved under stages[name]). A failed
+        run's record keeps the last successful one under "last_ok".
         """
         log = self.logger()
         record: dict[str, Any] = {}
@@ -163,8 +164,13 @@ class Project:
         except BaseException as exc:
             seconds = time.perf_counter() - t0
             log.error("stage %s: failed after %.2f s: %s\n%s", name, seconds, exc, traceback.format_exc())
-            self.doc["stages"][name] = {**record, "ok": False, "seconds": round(seconds, 3),
-                                        "error": str(exc), "finished": _now()}
+            previous = self.doc["stages"].get(name)
+            failed = {**record, "ok": False, "seconds": round(seconds, 3), "error": str(exc), "finished": _now()}
+            if isinstance(previous, dict):  # a failed or aborted run never erases the last good run's record
+                good = previous if previous.get("ok") else previous.get("last_ok")
+                if isinstance(good, dict):
+                    failed["last_ok"] = {k: v for k, v in good.items() if k != "last_ok"}
+            self.doc["stages"][name] = failed
             with contextlib.suppress(ProjectError, OSError):
                 self.save()
             raise

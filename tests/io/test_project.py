@@ -76,6 +76,21 @@ def test_stage_records_timing_and_errors_in_log(tmp_path: Path) -> None:
     assert "stage capture: done" in log and "stage sfm: failed" in log and "Traceback" in log
 
 
+def test_a_failed_run_keeps_the_last_good_runs_record(tmp_path: Path) -> None:
+    p = Project.create(tmp_path / "p")
+    with p.stage("train") as rec:
+        rec["steps"] = 2000
+    for _ in range(2):  # two failures in a row: the good record survives both
+        with pytest.raises(KeyboardInterrupt):
+            with p.stage("train") as rec:
+                rec["steps"] = 5
+                raise KeyboardInterrupt
+    train = Project.open(p.root).doc["stages"]["train"]
+    assert train["ok"] is False and train["steps"] == 5
+    assert train["last_ok"]["ok"] is True and train["last_ok"]["steps"] == 2000 and "last_ok" not in train["last_ok"]
+    p.close_log()
+
+
 def test_atomic_write_keeps_old_file_when_serialisation_fails(tmp_path: Path) -> None:
     path = tmp_path / "a.json"
     atomic_write_json(path, {"ok": 1})
