@@ -76,6 +76,10 @@ def add_panoptic_parsers(bsub) -> None:
                    help="gt: fuse ground-truth depth; nerf: train the room, then fuse rendered depth")
     b.add_argument("--minutes", type=float, default=3.0,
                    help="--source nerf: training budget in minutes (cpu-fast; a model in --work is resumed)")
+    b.add_argument("--max-steps", type=int, default=None,
+                   help="--source nerf: a step budget instead (also stops at --minutes; not load-dependent)")
+    b.add_argument("--method", choices=("nerfacto", "depth-nerfacto"), default=None,
+                   help="--source nerf: the training method (default: depth-nerfacto, the rooms have points)")
     b.add_argument("--scale", type=float, default=None,
                    help="--source nerf: render at this fraction of the capture size (default: the bench's)")
     b.add_argument("--score-scale", type=float, default=None,

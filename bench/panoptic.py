@@ -83,17 +83,22 @@ def evaluate(scene_dir: Path, voxel: float | None = None, max_views: int | None 
             "segments": _segments(scene)}
 
 
-def train_room(scene_dir: Path, minutes: float, preset: str = CPU_PRESET, log=print) -> dict:
-    """Train (or resume up to ``minutes`` in total) the field of a synthetic scene folder on the CPU."""
+def train_room(scene_dir: Path, minutes: float, preset: str = CPU_PRESET, log=print,
+               max_steps: int | None = None, method: str | None = None) -> dict:
+    """Train (or resume up to ``minutes`` / ``max_steps`` in total) the field of a synthetic scene
+    folder on the CPU; ``method`` None: nerf.training.default_method (depth-nerfacto: the rooms
+    have sparse points)."""
     from cloudstudio.nerf.training import build_trainer, resume_or_preset
 
-    cfg, _saved = resume_or_preset(scene_dir / "model", preset)
+    cfg, _saved = resume_or_preset(scene_dir / "model", preset, method)
     cfg.minutes, cfg.device = minutes, "cpu"
+    if max_steps is not None:
+        cfg.max_steps, cfg.early_stop = max_steps, False
     trainer = build_trainer(scene_dir, cfg)
     trainer.resume()
     log(f"training {scene_dir.name}: {cfg.preset}, from step {trainer.step_count}, up to {minutes} min")
     s = trainer.run()
-    return {"preset": cfg.preset, "steps": s.steps, "train_seconds": round(s.seconds, 1),
+    return {"preset": cfg.preset, "method": cfg.method, "steps": s.steps, "train_seconds": round(s.seconds, 1),
             "eval_psnr": s.eval_psnr, "reason": s.reason.value}
 
 
@@ -161,7 +166,8 @@ def _nerf_test_views(scene_dir: Path, model_src, score_scale: float = SCORE_SCAL
 
 
 def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bool = True, log=print,
-             scale: float | None = None, score_scale: float = SCORE_SCALE) -> dict:
+             scale: float | None = None, score_scale: float = SCORE_SCALE, max_steps: int | None = None,
+             method: str | None = None) -> dict:
     """``scale`` None: what `segment` renders (segmentation.labelling.ROOM_PIXELS)."""
     from cloudstudio.io.synthetic import write_scene
     from cloudstudio.segmentation.labelling import DEFAULT_VIEWS, ROOM_PIXELS, scale_for
@@ -169,7 +175,7 @@ def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bo
     scene_dir = work / name
     if not (scene_dir / "gt.json").is_file():
         write_scene(scene_dir, name, width=size[0], height=size[1], overwrite=True)
-    train = train_room(scene_dir, minutes, log=log)
+    train = train_room(scene_dir, minutes, log=log, max_steps=max_steps, method=method)
     if scale is None:
         from cloudstudio.segmentation.fusion import SyntheticDepthSource
 
@@ -181,7 +187,9 @@ def run_nerf(name: str, work: Path, minutes: float, size=DEFAULT_SIZE, sweep: bo
     tests = _nerf_test_views(scene_dir, main_views.src, score_scale)
     log(f"rendered {len(tests[0])} test views at {score_scale:g} of the capture size in "
         f"{time.perf_counter() - t:.1f} s (scoring, not counted)")
-    rec = {"scene": name, "depth_source": "nerf", "train": train, "score_scale": score_scale,
+    from cloudstudio.nerf.evaluate import depth_errors
+    depth = depth_errors([z for z, _, _ in tests[0]], [d for d, _, _ in tests[2]])  # the test views' z-depth
+    rec = {"scene": name, "depth_source": "nerf", "train": train, "score_scale": score_scale, **depth,
            **evaluate_nerf(scene_dir, main_views, DEFAULT_VIEWS, *tests)}
     if sweep:
         rows = []
@@ -222,6 +230,9 @@ def print_table(rec: dict) -> None:
           f"{rec['seconds']:.1f} s  (voxel {rec['voxel']:.3f} m, {rec['views_used']} views{extra})")
     if "pq_scene_gt_test_depth" in rec:
         print(f"  with ground-truth test depth: PQ^scene {rec['pq_scene_gt_test_depth']:.3f}; training {rec['train']}")
+    if rec.get("depth_abs_rel_median") is not None:
+        print(f"  rendered test depth: median abs rel {100 * rec['depth_abs_rel_median']:.2f} %, "
+              f"within 5 % {100 * rec['depth_within_5pct']:.1f} %")
     print(f"{'class':>8} {'PQ':>6} {'IoU':>6} {'TP':>3} {'FP':>3} {'FN':>3}")
     for c, v in rec["per_class"].items():
         print(f"{CLASS_NAMES.get(int(c), c):>8} {v.get('pq', float('nan')):6.3f} {v.get('iou', float('nan')):6.3f} "
@@ -246,7 +257,8 @@ def main(args) -> int:
             rec = run_nerf(args.scene, work, args.minutes, sweep=not getattr(args, "no_sweep", False),
                            log=lambda m: print(m, file=sys.stderr, flush=True),
                            scale=getattr(args, "scale", None),
-                           score_scale=getattr(args, "score_scale", None) or SCORE_SCALE)
+                           score_scale=getattr(args, "score_scale", None) or SCORE_SCALE,
+                           max_steps=getattr(args, "max_steps", None), method=getattr(args, "method", None))
         else:
             rec = run(args.scene, work, sweep=not getattr(args, "no_sweep", False))
     finally:
