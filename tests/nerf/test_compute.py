@@ -11,19 +11,14 @@ import torch
 from cloudstudio.nerf import compute, kernels, raykernels
 from cloudstudio.nerf.calibrate import MARGIN, calibrate, choose_plan
 from cloudstudio.nerf.compute import ComputePlan, apply_plan, fixed_plan, plan_for
-from cloudstudio.nerf.config import HashGridConfig, ProposalNetConfig, preset
+from cloudstudio.nerf.config import preset
 from cloudstudio.nerf.model import NerfactoModel, render_in_chunks
+from helpers.training import tiny_config
 
 
 def tiny_model_config():
-    cfg = preset("cpu-fast")
-    cfg.field.grid = HashGridConfig(num_levels=4, log2_hashmap_size=10, base_res=8, max_res=64)
-    cfg.field.hidden_dim = cfg.field.hidden_dim_color = 16
-    cfg.field.appearance_embed_dim = 4
-    cfg.proposal_nets = (ProposalNetConfig(num_levels=2, log2_hashmap_size=8, max_res=16, hidden_dim=8),
-                         ProposalNetConfig(num_levels=2, log2_hashmap_size=8, max_res=32, hidden_dim=8))
-    cfg.sampler.num_proposal_samples_per_ray = (16, 8)
-    cfg.sampler.num_nerf_samples_per_ray = 8
+    """tests/helpers' tiny cpu-fast model with a 64-ray batch (a calibration round takes ms)."""
+    cfg = tiny_config().model
     cfg.train_num_rays_per_batch = 64
     return cfg
 
