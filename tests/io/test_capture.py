@@ -24,6 +24,7 @@ from cloudstudio.io.errors import InputError, ProjectError
 from cloudstudio.io.keyframes import KeyframeSelector, sharpness, thin_uniform
 
 DATA = data_dir()
+real_data = pytest.mark.skipif(not (DATA / "beer").is_dir(), reason="shared data folder not present")
 W, H = 320, 240  # test video size; also the analysis size, so motions are in these pixels
 
 
@@ -251,6 +252,7 @@ def test_truncated_video_used_with_warning_or_refused(tmp_path):
     _raises(tmp_path / "stub.avi", "truncated")
 
 
+@real_data
 def test_truncated_real_h264(tmp_path):
     data = (DATA / "beer" / "Beer.mp4").read_bytes()  # index at the front, so it still opens
     (tmp_path / "beer_half.mp4").write_bytes(data[: len(data) // 2])
@@ -324,6 +326,7 @@ def test_photos_over_budget_thinned_and_truncated_jpeg_skipped(tmp_path):
 
 # --------------------------------------------------------------------------------- real data
 
+@real_data
 def test_real_videos_probe():
     beer = probe(DATA / "beer" / "Beer.mp4")
     assert (beer.kind, beer.codec, beer.n_frames, beer.width, beer.height) == \
@@ -352,21 +355,25 @@ def _check_real_video(path: Path, out: Path, n_frames: int, size: tuple[int, int
     return res
 
 
+@real_data
 @pytest.mark.slow  # 4-5 s alone, ~10 s with the 2 cores shared
 def test_beer_h264_keyframes(tmp_path):
     _check_real_video(DATA / "beer" / "Beer.mp4", tmp_path / "f", 706, (720, 1280))
 
 
+@real_data
 @pytest.mark.slow
 def test_figurine_hevc_keyframes(tmp_path):
     _check_real_video(DATA / "figurine" / "my_video.mp4", tmp_path / "f", 823, (720, 720))
 
 
+@real_data
 @pytest.mark.slow
 def test_room_video_keyframes(tmp_path):
     _check_real_video(DATA / "room_video" / "room.mp4", tmp_path / "f", 1091, (848, 364))
 
 
+@real_data
 @pytest.mark.slow
 def test_mouse_photos_mixed_orientation(tmp_path):
     res = extract_keyframes(DATA / "mouse" / "images", tmp_path / "f")
