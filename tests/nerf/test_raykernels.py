@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cloudstudio.nerf import fields, hashgrid_cpp, raykernels, render, samplers
+from cloudstudio.nerf import fields, hashgrid_cpp, kernels, raykernels, render, samplers
 from cloudstudio.nerf.config import preset
 from cloudstudio.nerf.model import NerfactoModel, render_in_chunks
 
@@ -40,9 +40,9 @@ def test_pdf_bins_kernel_matches_torch(stratified, padding, monkeypatch) -> None
     w = _weights(300, 64, 4)
     fast = samplers.pdf_bins(bins, w, 31, stratified, histogram_padding=padding,
                              generator=torch.Generator().manual_seed(5))
-    monkeypatch.setattr(raykernels, "usable", lambda *t: False)
-    ref = samplers.pdf_bins(bins, w, 31, stratified, histogram_padding=padding,
-                            generator=torch.Generator().manual_seed(5))
+    with kernels.using("reference"):  # the one switch (nerf/kernels.py): the torch references
+        ref = samplers.pdf_bins(bins, w, 31, stratified, histogram_padding=padding,
+                                generator=torch.Generator().manual_seed(5))
     assert fast.shape == ref.shape == (300, 32)
     assert (fast[:, 1:] >= fast[:, :-1]).all()
     # CDF sums: torch's cascade float sum vs a double sum, both rounded to float32 (~1e-7 per
@@ -89,8 +89,8 @@ def test_spatial_kernel_matches_torch(contraction, monkeypatch) -> None:
     aabb = torch.tensor([[-1.0, -2.0, -0.5], [2.0, 1.0, 0.5]]) if contraction == "none" else None
     sp = fields._Spatial(contraction, aabb)
     x, inside = sp(p)
-    monkeypatch.setattr(raykernels, "usable", lambda *t: False)
-    xr, ir = sp(p)
+    with kernels.using("reference"):
+        xr, ir = sp(p)
     torch.testing.assert_close(x, xr, rtol=1e-6, atol=1e-7, equal_nan=True)
     assert torch.equal(inside, ir) and inside.dtype == torch.bool
     assert not bool(inside[3]) and torch.isnan(x[3]).any()  # NaN stays NaN (x * inside, as torch)
@@ -130,9 +130,9 @@ def test_full_render_with_kernels_matches_torch_path(monkeypatch) -> None:
     d = torch.nn.functional.normalize(torch.randn(300, 3, generator=g), dim=-1)
     rays = model.make_rays(o, d)
     fast = render_in_chunks(model, rays, 128)
-    monkeypatch.setattr(raykernels, "usable", lambda *t: False)
-    monkeypatch.setattr(fields, "_FUSED_LINEAR", False)
-    ref = render_in_chunks(model, rays, 128)
+    with kernels.using("reference"):  # ray kernels, fused Linear and the compiled hash grid all off
+        assert not raykernels.usable(rays.origins)
+        ref = render_in_chunks(model, rays, 128)
     # sample placement moves by float rounding (pdf_bins above); colours follow to ~1e-5
     torch.testing.assert_close(fast.rgb, ref.rgb, rtol=0, atol=2e-4)
     torch.testing.assert_close(fast.accumulation, ref.accumulation, rtol=0, atol=2e-4)
