@@ -98,7 +98,7 @@ def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = Fals
         result.train_record = rec
         psnr = "n/a" if rec.get("eval_psnr") is None else f"{rec['eval_psnr']:.2f} dB"
         result.lines.append(f"Trained:            {rec['steps']} steps, {rec['train_seconds'] / 60:.1f} min "
-                            f"({rec['preset']}), held-out PSNR {psnr}")
+                            f"({rec['preset']}{', ' + rec['method'] if rec.get('method') else ''}), held-out PSNR {psnr}")
         if rec.get("train_seconds"):
             from cloudstudio.nerf.config import preset as _preset
             from cloudstudio.nerf.compute import ComputePlan

@@ -130,9 +130,11 @@ def train_stage(project: Path, trainer, cfg, resumed: bool, who: str = "train"):
 
 def run_record(trainer, summary) -> dict:
     """The figures of a finished run (nerf.trainer.RunSummary) kept in project.json's
-    stages["train"]: reason, steps, train_seconds, eval_psnr (dB or None), preset, compute_plan."""
+    stages["train"]: reason, steps, train_seconds, eval_psnr (dB or None), preset, method,
+    compute_plan."""
     return {"reason": summary.reason.value, "steps": summary.steps, "train_seconds": round(summary.seconds, 1),
-            "eval_psnr": summary.eval_psnr, "preset": trainer.cfg.preset, "compute_plan": trainer.plan.to_dict()}
+            "eval_psnr": summary.eval_psnr, "preset": trainer.cfg.preset, "method": trainer.cfg.method,
+            "compute_plan": trainer.plan.to_dict()}
 
 
 def step_speeds(trainer) -> tuple[float, float, float] | None:

@@ -59,7 +59,8 @@ def test_run_record_and_speeds() -> None:
                               step_cpu_seconds=[9.0] * WARMUP_STEPS + [0.2, 0.6, 0.4])
     summary = SimpleNamespace(reason=StopReason.MAX_STEPS, steps=7, seconds=12.345, eval_psnr=None)
     assert run_record(trainer, summary) == {"reason": "max_steps", "steps": 7, "train_seconds": 12.3,
-                                            "eval_psnr": None, "preset": "cpu-fast", "compute_plan": {"threads": 2}}
+                                            "eval_psnr": None, "preset": "cpu-fast", "method": "nerfacto",
+                                            "compute_plan": {"threads": 2}}
     # the warm-up steps are left out: medians 0.2 s and 0.4 CPU-s, mean 0.2 s
     assert speed_record(trainer) == {"seconds_per_step": 0.2, "cpu_seconds_per_step": 0.4,
                                      "mean_seconds_per_step": 0.2}
