@@ -71,3 +71,19 @@ def box_room_views(size: int = 48, extra_meshes=(), extra_colours=()) -> list[RG
 def box_distance(points: np.ndarray) -> np.ndarray:
     """Unsigned distance (N,) of points inside the room to its surface (the nearest wall)."""
     return np.minimum(points - ROOM_LO, ROOM_HI - points).min(1)
+
+
+def ring_c2w(n: int, radius: float = 2.0, height: float = 0.3) -> np.ndarray:
+    """(n, 4, 4) OpenCV c2w of n cameras on a horizontal ring (+z up) looking at the origin."""
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        z = -eye / np.linalg.norm(eye)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+        T[:3, 3] = eye
+        out.append(T)
+    return np.stack(out)

@@ -11,7 +11,6 @@ InputError, never another exception, and never names an image outside the datase
 from __future__ import annotations
 
 import json
-import math
 import os
 import struct
 import time
@@ -27,6 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
+from helpers import rooms
 from cloudstudio.io import dataset as D
 from cloudstudio.io.cameras import opencv_to_opengl, rotmat_to_qvec
 from cloudstudio.io.errors import InputError, ProjectError
@@ -46,18 +46,7 @@ def png(path: Path, size=(32, 32), colour=(200, 60, 30)) -> Path:
 
 def ring_c2w(n: int = N) -> np.ndarray:
     """OpenCV c2w of n cameras on a ring of radius 2 looking at the origin."""
-    out = []
-    for k in range(n):
-        a = 2 * math.pi * k / n
-        eye = np.array([2 * math.cos(a), 2 * math.sin(a), 0.3])
-        z = -eye / np.linalg.norm(eye)
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x /= np.linalg.norm(x)
-        T = np.eye(4)
-        T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-        T[:3, 3] = eye
-        out.append(T)
-    return np.stack(out)
+    return rooms.ring_c2w(n)
 
 
 def transforms_doc(names=None) -> dict:

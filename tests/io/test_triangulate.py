@@ -8,7 +8,6 @@ back-projected from the rendered depth) and its depth/ images (z-depth in metres
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from cloudstudio.io.importer import import_dataset, load_any
 from cloudstudio.io.ply import read_points_ply
 from cloudstudio.io.project import Project
 from cloudstudio.io.scenefile import load_scene
+from helpers.rooms import ring_c2w
 from cloudstudio.io.triangulate import TooFewPointsError, TriangulationConfig, _runs, _subset, triangulate
 
 
@@ -151,15 +151,7 @@ def test_a_dataset_with_points_keeps_its_own(room, tmp_path) -> None:
 def _blank_dataset(root: Path, n: int = 4) -> Path:
     """n grey 64x48 images on a ring of cameras looking at the origin: nothing to match."""
     frames = []
-    for k in range(n):
-        a = 2 * math.pi * k / n
-        eye = np.array([2 * math.cos(a), 2 * math.sin(a), 0.3])
-        z = -eye / np.linalg.norm(eye)
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x /= np.linalg.norm(x)
-        c2w = np.eye(4)
-        c2w[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-        c2w[:3, 3] = eye
+    for k, c2w in enumerate(ring_c2w(n)):
         (root / "images").mkdir(parents=True, exist_ok=True)
         Image.new("RGB", (64, 48), (120, 120, 120)).save(root / "images" / f"{k}.png")
         frames.append({"file_path": f"images/{k}.png", "transform_matrix": opencv_to_opengl(c2w).tolist()})
