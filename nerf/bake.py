@@ -156,7 +156,6 @@ def views_points(views: Sequence[RGBDView], min_accumulation: float, depth_edge:
             np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8))
 
 
-_views_points = views_points  # the old name, still imported by nerf/export.py
 
 
 def views_voxel(views: Sequence[RGBDView], min_accumulation: float, config: BakeConfig = BakeConfig()) -> float:

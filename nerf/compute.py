@@ -142,7 +142,7 @@ def cache_key(cfg: NerfactoConfig, info: dict | None = None) -> str:
 
     info = info or describe()
     try:
-        kernels_hash = hashgrid_cpp._source_hash()
+        kernels_hash = hashgrid_cpp.source_hash()
     except OSError:
         kernels_hash = "missing"
     return fingerprint(info, {"workload": workload(cfg), "kernels": kernels_hash, "v": CACHE_VERSION,

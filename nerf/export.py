@@ -62,18 +62,17 @@ def export_scale(tm, cams: Sequence[tuple], voxel: float | None, min_accumulatio
     scene's median distance is ``footprint_voxels`` voxels (TSDF fusion and the voxel-averaged
     point cloud keep nothing finer than a voxel, and several views see each patch, so finer
     pixels only cost time). The median distance, and the voxel when not given
-    (nerf.bake.default_voxel), come from a probe render of PROBE_VIEWS views at PROBE_SCALE.
+    (nerf.bake.views_voxel), come from a probe render of PROBE_VIEWS views at PROBE_SCALE.
     Footprint of a pixel at distance t, rendered at scale s of focal length f (pixels):
     t / (f s), so s = t_median / (f voxel footprint_voxels), clipped to [MIN_SCALE, MAX_SCALE]."""
-    from cloudstudio.nerf.bake import BakeConfig, _views_points, default_voxel, render_rgbd
+    from cloudstudio.nerf.bake import render_rgbd, views_voxel
 
     probe_cams = [cams[k] for k in np.linspace(0, len(cams) - 1, min(PROBE_VIEWS, len(cams))).round().astype(int)]
     probe = render_rgbd(tm, probe_cams, PROBE_SCALE, cancel)
     if probe is None:
         raise ExportCancelled()
-    cfg = BakeConfig()
     if voxel is None:
-        voxel = default_voxel(_views_points(probe, min_accumulation, cfg.depth_edge)[0], cfg.voxel_fraction)
+        voxel = views_voxel(probe, min_accumulation)
     dist = np.concatenate([v.distance[(v.accumulation >= min_accumulation) & np.isfinite(v.distance)] for v in probe])
     if len(dist) == 0:
         return MAX_SCALE, voxel

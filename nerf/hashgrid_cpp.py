@@ -60,7 +60,6 @@ def source_hash() -> str:
     return h.hexdigest()[:10]
 
 
-_source_hash = source_hash  # the old name, still called by nerf/compute.py
 
 
 def missing_tools() -> str | None:
