@@ -127,6 +127,10 @@ def test_read_only_output_folder(workdir: Path) -> None:
         pytest.skip("needs root to switch to the unprivileged user 'nobody'")
     if not shutil.which("setpriv"):
         pytest.skip("setpriv (util-linux) not installed")
+    as_nobody = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable]
+    probe = subprocess.run([*as_nobody, "-c", "import cloudstudio.cli"], capture_output=True, timeout=120)
+    if probe.returncode != 0:  # e.g. a checkout under a private (0700) temporary folder
+        pytest.skip("'nobody' cannot read this checkout's installed package")
     base = Path(tempfile.mkdtemp(prefix="cs-ro-", dir="/tmp"))
     try:
         base.chmod(0o755)
@@ -135,8 +139,7 @@ def test_read_only_output_folder(workdir: Path) -> None:
         ro = base / "read only"
         ro.mkdir(mode=0o555)
         ro.chmod(0o555)
-        cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups",
-               sys.executable, "-m", "cloudstudio.cli", "ingest", str(video), "-o", str(ro / "p"), "-q"]
+        cmd = [*as_nobody, "-m", "cloudstudio.cli", "ingest", str(video), "-o", str(ro / "p"), "-q"]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "HOME": str(base)})
         assert proc.returncode == 2, proc.stderr
         assert "Cannot write" in proc.stderr and "What to do" in proc.stderr
