@@ -2,12 +2,13 @@
 
 Frame layout (every message, little endian)::
 
-    | MAGIC 0xC5 (u8) | VERSION 1 (u8) | tag (u8) | body |
+    | MAGIC 0xC5 (u8) | VERSION 2 (u8) | tag (u8) | body |
 
 The body is the message's wire fields in the order of its ``WIRE`` table: fixed-width numbers
-packed with ``struct`` (``<B <H <I <Q <f``), a SHA-256 as 32 raw bytes, text as a u8 byte-length
-prefix + strict UTF-8, bytes as a u16 length prefix + data. Nothing is implicit: no padding, no
-optional fields, no trailing bytes. A frame is at most ``MAX_MESSAGE_BYTES``.
+packed with ``struct`` (``<B <H <I <Q <f``), a SHA-256 (32) or a client id (16) as raw bytes,
+text as a u8 byte-length prefix + strict UTF-8, bytes as a u16 length prefix + data. Nothing is
+implicit: no padding, no optional fields, no trailing bytes. A frame is at most
+``MAX_MESSAGE_BYTES``.
 
 Numbers on the wire are finite by construction: every float field is rounded to float32 when a
 message is built and NaN/inf (or values that overflow float32) are refused, so ``decode(encode(m))
@@ -42,8 +43,9 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 MAGIC = 0xC5
-VERSION = 1
-PROTOCOL_VERSION = 1  # session semantics (Hello); VERSION is the frame format
+VERSION = 2  # 2: Hello carries a client id; Welcome
+PROTOCOL_VERSION = 2  # session semantics (Hello); VERSION is the frame format
+CLIENT_ID_BYTES = 16
 CHUNK_BYTES = 16384  # scene chunk payload; 16 KiB is the interoperable data-channel message size
 MAX_SCENE_BYTES = (1 << 32) - 1
 MAX_CHUNKS = -(-MAX_SCENE_BYTES // CHUNK_BYTES)
@@ -136,22 +138,27 @@ class _F32:
         return vals if self.n > 1 else vals[0]
 
 
-class _Digest:
+class _Fixed:
+    """Exactly `n` raw bytes (a SHA-256, a client id); hex text is accepted when building."""
+
+    def __init__(self, n: int, what: str) -> None:
+        self.n, self.what = n, what
+
     def coerce(self, v: Any, where: str) -> bytes:
         if isinstance(v, str):
             try:
                 v = bytes.fromhex(v)
             except ValueError as exc:
-                raise CodecError(f"{where}: not a hex digest") from exc
-        if not isinstance(v, (bytes, bytearray, memoryview)) or len(v) != 32:
-            raise CodecError(f"{where}: a SHA-256 is 32 bytes")
+                raise CodecError(f"{where}: not hex") from exc
+        if not isinstance(v, (bytes, bytearray, memoryview)) or len(v) != self.n:
+            raise CodecError(f"{where}: a {self.what} is {self.n} bytes")
         return bytes(v)
 
     def pack(self, v: bytes) -> bytes:
         return v
 
     def unpack(self, r: _Reader) -> bytes:
-        return r.take(32)
+        return r.take(self.n)
 
 
 class _Text:
@@ -208,7 +215,8 @@ class _Blob:
 
 U16, U32, U64 = _Int("H"), _Int("I"), _Int("Q")
 PEER_NAME = _Text(64, min_len=1)
-DIGEST = _Digest()
+DIGEST = _Fixed(32, "SHA-256")
+CLIENT_ID = _Fixed(CLIENT_ID_BYTES, "client id")
 
 
 @dataclass(frozen=True)
@@ -230,11 +238,17 @@ class Message:
 
 @dataclass(frozen=True)
 class Hello(Message):
+    """First message each way. A viewer's `client_id` is random, kept for every rejoin of its
+    session and seen only by the host: it, not `peer_name`, says which viewer this is (a name is
+    a label; the host cleans it and makes it unique, see names.py). The host sends zeros."""
+
     protocol_version: int
     peer_name: str
     role: Role
+    client_id: bytes
     TAG: ClassVar[int] = 1
-    WIRE: ClassVar = (("protocol_version", U16), ("role", _Enum(Role)), ("peer_name", PEER_NAME))
+    WIRE: ClassVar = (("protocol_version", U16), ("role", _Enum(Role)),
+                      ("client_id", CLIENT_ID), ("peer_name", PEER_NAME))
 
 
 @dataclass(frozen=True)
@@ -376,9 +390,19 @@ class Bye(Message):
     WIRE: ClassVar = (("reason", _Text(200)),)
 
 
+@dataclass(frozen=True)
+class Welcome(Message):
+    """Host -> viewer, after its Hello: the label the session shows for this viewer (unique),
+    the name ControlState and GrantControl use for it."""
+
+    name: str
+    TAG: ClassVar[int] = 14
+    WIRE: ClassVar = (("name", PEER_NAME),)
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     Hello, Pose, RequestControl, GrantControl, ReleaseControl, ControlState, SceneOffer,
-    SceneChunk, SceneAck, SceneHave, Ping, Pong, Bye)
+    SceneChunk, SceneAck, SceneHave, Ping, Pong, Bye, Welcome)
 _BY_TAG = {cls.TAG: cls for cls in MESSAGE_TYPES}
 if len(_BY_TAG) != len(MESSAGE_TYPES) or 0 in _BY_TAG:  # a real check: survives python -O
     raise RuntimeError("session message tags must be unique and non-zero")

@@ -9,9 +9,16 @@ Two declarative tables (read them as the protocol's specification):
   (chunks within a window beyond the last ack) --SceneHave--> STREAMING (ControlState sent;
   poses, control, pings). From OFFERED the viewer may answer SceneHave at once (cached).
   A lost or silent live viewer goes to DISCONNECTED for `grace_s`: a new connection whose Hello
-  carries the same name takes the place back (no "joined" again, scene resumes from its ack);
-  otherwise GraceExpired -> GONE. Bye, a refused Hello, a hello timeout or too many protocol
-  violations -> GONE (slot deleted).
+  carries the same client id takes the place back (no "joined" again, scene resumes from its
+  ack); otherwise GraceExpired -> GONE. Bye, a refused Hello, a hello timeout or too many
+  protocol violations -> GONE (slot deleted).
+
+Identity: a viewer is its Hello's random `client_id`, which only the host sees (no message
+carries it onwards), so no viewer can take another's place by copying a name. The name it asks
+for is cleaned and made unique among the host and every slot, dropped ones included
+(names.clean_name / unique_name: "Ana", "Ana (2)"); the host tells each viewer its label
+(Welcome), and ControlState, GrantControl, GrantTo and Notify use these labels. A rejoining
+viewer keeps its label.
 
 Control: the host keeps (leader name, epoch); epoch 1 = the host leads. Every change bumps the
 epoch and is broadcast as ControlState to streaming viewers. RequestControl / GrantControl /
@@ -31,12 +38,14 @@ import enum
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
-from .codec import (PROTOCOL_VERSION, Bye, ControlState, GrantControl, Hello, Ping, Pong, Pose,
-                    ReleaseControl, RequestControl, Role, SceneAck, SceneChunk, SceneHave)
+from .codec import (CLIENT_ID_BYTES, PROTOCOL_VERSION, Bye, ControlState, GrantControl, Hello,
+                    Ping, Pong, Pose, ReleaseControl, RequestControl, Role, SceneAck, SceneChunk,
+                    SceneHave, Welcome)
 from .machines import (Broadcast, CloseConnection, Connected, ControlRequested, GrantTo, Ignored,
                        LeaderChanged, LocalPose, Lost, MachineBase, Malformed, Notify, PoseFilter,
                        ProtocolViolation, Received, SendTo, SessionConfig, Share, ShowPose, Stop,
                        TakeControl, TimerFired)
+from .names import clean_name, unique_name
 
 
 class HostState(enum.Enum):
@@ -62,7 +71,8 @@ class Tick:
 @dataclass(frozen=True)
 class HelloAccepted:
     peer: str
-    name: str
+    name: str  # as asked for (raw)
+    client_id: bytes
 
 
 @dataclass(frozen=True)
@@ -108,7 +118,7 @@ HOST_TABLE: dict[tuple[HostState, type], tuple[HostState, tuple[str, ...]]] = {
 LIVE = (S.OFFERED, S.SENDING_SCENE, S.STREAMING)
 SLOT_TABLE: dict[tuple[SlotState, type], tuple[SlotState, tuple[str, ...]]] = {
     (S.CONNECTING, Hello): (S.CONNECTING, ("check_hello",)),
-    (S.CONNECTING, HelloAccepted): (S.OFFERED, ("bind_name", "send_offer")),
+    (S.CONNECTING, HelloAccepted): (S.OFFERED, ("bind_viewer", "send_offer")),
     (S.CONNECTING, HelloRefused): (S.GONE, ("refuse",)),
     (S.CONNECTING, HelloTimeout): (S.GONE, ("close",)),
     (S.CONNECTING, Lost): (S.GONE, ("forget",)),
@@ -136,11 +146,13 @@ for _s in LIVE:
 
 @dataclass
 class Slot:
-    """One viewer connection. `acked`/`sent`: scene chunks confirmed / sent so far."""
+    """One viewer connection. `acked`/`sent`: scene chunks confirmed / sent so far; `name`: the
+    viewer's unique label, `client_id`: who it is (both None until its Hello is accepted)."""
 
     peer: str
     state: SlotState = SlotState.CONNECTING
     name: str | None = None
+    client_id: bytes | None = None
     acked: int = 0
     sent: int = 0
     last_seen_ms: int = 0
@@ -155,7 +167,7 @@ class HostMachine(MachineBase):
                  config: SessionConfig | None = None,
                  grant_policy: Callable[[str], bool] = lambda name: False) -> None:
         super().__init__(clock, config or SessionConfig())
-        self.name, self.scene, self.grant_policy = name, scene, grant_policy
+        self.name, self.scene, self.grant_policy = clean_name(name, "host"), scene, grant_policy
         self.state = HostState.IDLE
         self.slots: dict[str, Slot] = {}
         self.leader, self.epoch = name, 1
@@ -317,21 +329,25 @@ class HostMachine(MachineBase):
         elif m.protocol_version != PROTOCOL_VERSION:
             self._post(HelloRefused(ev.peer, f"protocol {m.protocol_version}; the host speaks "
                                              f"{PROTOCOL_VERSION}"))
-        elif m.peer_name == self.name:
-            self._post(HelloRefused(ev.peer, "that name is the host's"))
+        elif m.client_id == bytes(CLIENT_ID_BYTES):
+            self._post(HelloRefused(ev.peer, "a viewer needs a client id"))
         else:
-            self._post(HelloAccepted(ev.peer, m.peer_name))
+            self._post(HelloAccepted(ev.peer, m.peer_name, m.client_id))
 
     def _refuse(self, ev: HelloRefused) -> None:
         self._cancel_timer(f"hello:{ev.peer}")
         self._emit(SendTo(ev.peer, Bye(ev.reason)), CloseConnection(ev.peer))
 
-    def _bind_name(self, ev: HelloAccepted) -> None:
-        """Name the slot; a slot already holding that name is this viewer's previous life."""
+    def _bind_viewer(self, ev: HelloAccepted) -> None:
+        """Bind the slot to its client id; a slot already holding that id is this viewer's
+        previous life (it keeps its label), else the viewer gets a fresh unique label."""
         self._cancel_timer(f"hello:{ev.peer}")
         slot = self.slots[ev.peer]
-        slot.name = ev.name
-        for old in [s for s in self.slots.values() if s is not slot and s.name == ev.name]:
+        slot.client_id = ev.client_id
+        olds = [s for s in self.slots.values() if s is not slot and s.client_id == ev.client_id]
+        others = [s.name for s in self.slots.values() if s is not slot and s not in olds]
+        slot.name = olds[0].name if olds else unique_name(clean_name(ev.name), [self.name, *others])
+        for old in olds:
             slot.rejoined = True
             if old.state is SlotState.DISCONNECTED:
                 self._cancel_timer(f"grace:{old.peer}")
@@ -343,7 +359,9 @@ class HostMachine(MachineBase):
             del self.slots[old.peer]
 
     def _send_offer(self, ev: HelloAccepted) -> None:
-        self._emit(SendTo(ev.peer, Hello(PROTOCOL_VERSION, self.name, Role.HOST)),
+        self._emit(SendTo(ev.peer, Hello(PROTOCOL_VERSION, self.name, Role.HOST,
+                                         bytes(CLIENT_ID_BYTES))),
+                   SendTo(ev.peer, Welcome(self.slots[ev.peer].name)),
                    SendTo(ev.peer, self.scene.offer()))
 
     def _begin_transfer(self, ev: Received) -> None:

@@ -11,9 +11,10 @@ event or a stale timer an `Ignored` effect.
 
 Conventions: times in integer milliseconds from an injected clock ``now_ms() -> int`` (monotonic;
 the host's clock is the *session clock*, see codec.Pose), durations in seconds in effects. Peers
-are opaque connection ids chosen by the wiring layer; viewers are known by the name in their
-Hello. The wiring sends `codec.Pose` on the unordered, maxRetransmits=0 channel and every other
-message on the reliable one. Thread affinity: a machine is not thread-safe; drive it from one
+are opaque connection ids chosen by the wiring layer; viewers are known by the random client id
+in their Hello and shown by a unique label the host gives them (host_machine, names.py). The
+wiring sends `codec.Pose` on the unordered, maxRetransmits=0 channel and every other message on
+the reliable one. Thread affinity: a machine is not thread-safe; drive it from one
 thread (the session's event loop).
 """
 

@@ -1,6 +1,7 @@
 """Viewer side of a session: one pure state machine (no I/O). ``VIEWER_TABLE`` is the protocol::
 
-    IDLE --Join--> JOINING --Connected: Hello--> (host Hello ok: ping + tick) --SceneOffer-->
+    IDLE --Join--> JOINING --Connected: Hello--> (host Hello ok: ping + tick; Welcome: our
+    label) --SceneOffer-->
     RECEIVING_SCENE --(cached: SceneHave | chunks, acks, hash ok: SceneHave + SceneReady)-->
     FOLLOWING <--LookAround / Follow (snap back to the latest leader pose)--> FREE_LOOK
     FOLLOWING / FREE_LOOK --ControlState naming us--> LEADING --ControlState naming another-->
@@ -15,6 +16,11 @@ a new code; an attempt has `rejoin_attempt_timeout_s`); when backoffs run out ->
 rejoin keeps the control epoch, the pose filter and any scene bytes (the transfer resumes from
 the last full chunk via SceneAck).
 
+Identity: the Hello carries `client_id`, random per machine (per session) and the same on every
+rejoin, which is how the host knows us; the name we ask for is only a label, and the host's
+Welcome says the label it gave us (cleaned and unique, e.g. "Ana (2)"). ControlState names the
+leader by label, so "we lead" is ``leader == label``, never a comparison with the asked-for name.
+
 Poses: a received pose is shown only if it passes machines.PoseFilter (current epoch, newer seq,
 <= max_pose_age_ms on the session clock estimated from Ping/Pong). A leading viewer stamps its
 poses with its estimate of the session clock. Collaborators (injected): `clock` (ms),
@@ -25,12 +31,13 @@ from __future__ import annotations
 
 import enum
 import hashlib
+import secrets
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
-from .codec import (CHUNK_BYTES, PROTOCOL_VERSION, Bye, ControlState, GrantControl, Hello, Ping,
-                    Pong, Pose, ReleaseControl, RequestControl, Role, SceneAck, SceneChunk,
-                    SceneHave, SceneOffer)
+from .codec import (CHUNK_BYTES, CLIENT_ID_BYTES, PROTOCOL_VERSION, Bye, ControlState,
+                    GrantControl, Hello, Ping, Pong, Pose, ReleaseControl, RequestControl, Role,
+                    SceneAck, SceneChunk, SceneHave, SceneOffer, Welcome)
 from .machines import (AskControl, ClockEstimate, CloseConnection, Connected, Follow, HandBack,
                        HandTo, Ignored, Join, LeaderChanged, Leave, LocalPose, LookAround, Lost,
                        MachineBase, Malformed, Notify, PoseFilter, ProtocolViolation, Received,
@@ -107,6 +114,7 @@ for _s in CONNECTING:
     VIEWER_TABLE[(_s, Connected)] = (_s, ("say_hello",))
     VIEWER_TABLE[(_s, Hello)] = (_s, ("check_host",))
     VIEWER_TABLE[(_s, HostAccepted)] = (_s, ("start_ticking",))
+    VIEWER_TABLE[(_s, Welcome)] = (_s, ("take_label",))
     VIEWER_TABLE[(_s, HostRefused)] = (V.FAILED, ("refuse_host",))
     VIEWER_TABLE[(_s, SceneOffer)] = (V.RECEIVING_SCENE, ("answer_offer",))
 for _s in WATCHING:
@@ -130,9 +138,14 @@ class ViewerMachine(MachineBase):
     """The joining side. Drive with handle(event) / receive_bytes(peer, frame); see module doc."""
 
     def __init__(self, name: str, clock: Callable[[], int], scene_cache: Any,
-                 config: SessionConfig | None = None) -> None:
+                 config: SessionConfig | None = None, client_id: bytes | None = None) -> None:
+        """`name`: the label asked for; `client_id`: CLIENT_ID_BYTES random bytes (made here if
+        None), kept for every rejoin of this machine."""
         super().__init__(clock, config or SessionConfig())
         self.name, self.scene_cache = name, scene_cache
+        self.client_id = client_id if client_id is not None else secrets.token_bytes(
+            CLIENT_ID_BYTES)
+        self.label: str | None = None  # the host's (unique) name for us, from its Welcome
         self.state = ViewerState.IDLE
         self.conn: str | None = None
         self._dead: set[str] = set()  # connections dropped: their late events are stale
@@ -178,8 +191,8 @@ class ViewerMachine(MachineBase):
         self.state = state
 
     def _content_problem(self, msg: Any) -> str | None:
-        if isinstance(msg, SceneOffer) and not self._greeted:
-            return "SceneOffer before the host's Hello"
+        if isinstance(msg, (SceneOffer, Welcome)) and not self._greeted:
+            return f"{type(msg).__name__} before the host's Hello"
         if isinstance(msg, SceneChunk) and self._offer is not None:
             offer, have = self._offer, len(self._buffer) // CHUNK_BYTES
             want = min(CHUNK_BYTES, offer.size_bytes - have * CHUNK_BYTES)
@@ -222,7 +235,7 @@ class ViewerMachine(MachineBase):
 
     def _say_hello(self, ev: Connected) -> None:
         self.conn, self._greeted = ev.peer, False
-        self._send(Hello(PROTOCOL_VERSION, self.name, Role.VIEWER))
+        self._send(Hello(PROTOCOL_VERSION, self.name, Role.VIEWER, self.client_id))
 
     def _check_host(self, ev: Received) -> None:
         m = ev.msg
@@ -233,6 +246,9 @@ class ViewerMachine(MachineBase):
         else:
             self.host_name, self._greeted = m.peer_name, True
             self._post(HostAccepted())
+
+    def _take_label(self, ev: Received) -> None:
+        self.label = ev.msg.name
 
     def _start_ticking(self, ev: Any) -> None:
         self._send_ping()  # the first round trip gives the clock offset before any pose
@@ -325,7 +341,7 @@ class ViewerMachine(MachineBase):
         self.epoch, self.leader = m.epoch, m.leader_peer
         if changed:
             self._emit(LeaderChanged(m.leader_peer, m.epoch))
-        leads = m.leader_peer == self.name
+        leads = self.label is not None and m.leader_peer == self.label
         if changed or leads != (self.state is ViewerState.LEADING):
             self._post(BecameLeader() if leads else LeaderIsOther())
 

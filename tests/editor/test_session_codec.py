@@ -13,11 +13,13 @@ from hypothesis import strategies as st
 
 from cloudstudio.editor.session import codec
 from cloudstudio.editor.session.codec import (
-    CHUNK_BYTES, MAX_MESSAGE_BYTES, Bye, CodecError, ControlState, GrantControl, Hello, Ping,
+    CHUNK_BYTES, MAX_MESSAGE_BYTES, Bye, Welcome, CodecError, ControlState, GrantControl, Hello, Ping,
     Pong, Pose, ReleaseControl, RequestControl, Role, SceneAck, SceneChunk, SceneHave,
     SceneOffer, decode, encode)
 
 SHA = hashlib.sha256(b"scene").digest()
+CID = bytes([0x11]) * 16  # a client id
+HELLO_HEAD = "c5 02 01 0200 02" + "11" * 16  # a viewer's Hello up to its name
 
 
 def pose(**kw) -> Pose:
@@ -28,7 +30,7 @@ def pose(**kw) -> Pose:
 
 
 EXAMPLES = [
-    Hello(1, "ana", Role.VIEWER), pose(), RequestControl(7), GrantControl(2, "bo"),
+    Hello(2, "ana", Role.VIEWER, CID), Welcome("ana (2)"), pose(), RequestControl(7), GrantControl(2, "bo"),
     ReleaseControl(9), ControlState(4, "host"), SceneOffer(SHA, 40000, 3, "living room"),
     SceneChunk(2, b"\x00\xff"), SceneAck(SHA, 1), SceneHave(SHA), Ping(5, 6), Pong(5, 6, 7),
     Bye("done"),
@@ -37,20 +39,25 @@ EXAMPLES = [
 
 # ------------------------------------------------------------------ exact bytes
 def test_hello_exact_bytes():
-    # c5 magic, 01 version, 01 tag; protocol_version u16 LE 0100; role VIEWER=2 -> 02;
-    # name: u8 length 03 + b"ana" = 61 6e 61
-    assert encode(Hello(1, "ana", Role.VIEWER)) == bytes.fromhex("c5 01 01 0100 02 03 616e61")
+    # c5 magic, 02 version, 01 tag; protocol_version u16 LE 0200; role VIEWER=2 -> 02;
+    # client id: 16 raw bytes 11..11; name: u8 length 03 + b"ana" = 61 6e 61
+    assert encode(Hello(2, "ana", Role.VIEWER, CID)) == bytes.fromhex(HELLO_HEAD + "03 616e61")
+
+
+def test_welcome_exact_bytes():
+    # tag 0x0e; name: u8 length 07 + b"ana (2)"
+    assert encode(Welcome("ana (2)")) == bytes.fromhex("c5 02 0e 07 616e61202832 29")
 
 
 def test_ping_exact_bytes():
     # tag 0x0b; nonce u64 LE of 0x0102030405060708 -> 08..01; t_ms 1000 = 0x3e8 -> e803 + 6 zeros
     assert encode(Ping(0x0102030405060708, 1000)) == bytes.fromhex(
-        "c5 01 0b 0807060504030201 e803000000000000")
+        "c5 02 0b 0807060504030201 e803000000000000")
 
 
 def test_scene_chunk_exact_bytes():
     # tag 08; index u32 2 -> 02000000; data length u16 2 -> 0200; data 00 ff
-    assert encode(SceneChunk(2, b"\x00\xff")) == bytes.fromhex("c5 01 08 02000000 0200 00ff")
+    assert encode(SceneChunk(2, b"\x00\xff")) == bytes.fromhex("c5 02 08 02000000 0200 00ff")
 
 
 def test_pose_exact_bytes():
@@ -58,7 +65,7 @@ def test_pose_exact_bytes():
     # 0000003f, 500=0x43fa0000 -> 0000fa43, 320=0x43a00000 -> 0000a043, 240=0x43700000 ->
     # 00007043; u16 640=0x0280 -> 8002, 480=0x01e0 -> e001. 3 + 4+8+4 + 12+16+16 + 4 = 67 bytes.
     expected = bytes.fromhex(
-        "c5 01 02" "01000000" "0200000000000000" "03000000"
+        "c5 02 02" "01000000" "0200000000000000" "03000000"
         "0000803f 000000c0 0000003f" "0000803f 00000000 00000000 00000000"
         "0000fa43 0000fa43 0000a043 00007043" "8002 e001")
     assert encode(pose()) == expected and len(expected) == 67
@@ -66,7 +73,7 @@ def test_pose_exact_bytes():
 
 def test_control_state_exact_bytes():
     # tag 06; epoch 4 -> 04000000; "host" -> 04 686f7374
-    assert encode(ControlState(4, "host")) == bytes.fromhex("c5 01 06 04000000 04 686f7374")
+    assert encode(ControlState(4, "host")) == bytes.fromhex("c5 02 06 04000000 04 686f7374")
 
 
 # ------------------------------------------------------------------ round trips
@@ -112,14 +119,14 @@ def reject(data: bytes, match: str) -> None:
 
 
 def test_rejects_unknown_tag():
-    reject(bytes.fromhex("c501ff"), "unknown message tag 255")
-    reject(bytes.fromhex("c50100"), "unknown message tag 0")
+    reject(bytes.fromhex("c502ff"), "unknown message tag 255")
+    reject(bytes.fromhex("c50200"), "unknown message tag 0")
 
 
 def test_rejects_wrong_magic_and_version():
     good = encode(RequestControl(7))
     reject(b"\xc4" + good[1:], "wrong magic")
-    reject(good[:1] + b"\x02" + good[2:], "unsupported codec version 2")
+    reject(good[:1] + b"\x01" + good[2:], "unsupported codec version 1")
 
 
 def test_rejects_truncated_and_trailing():
@@ -136,7 +143,7 @@ def test_rejects_oversize_frame_before_parsing():
 
 def test_rejects_chunk_length_over_cap():
     # a length prefix of CHUNK_BYTES + 1 inside a frame that is itself small
-    data = bytes.fromhex("c501 08 00000000") + struct.pack("<H", CHUNK_BYTES + 1) + b"x" * 10
+    data = bytes.fromhex("c502 08 00000000") + struct.pack("<H", CHUNK_BYTES + 1) + b"x" * 10
     reject(data, "exceeds its cap")
 
 
@@ -149,14 +156,14 @@ def test_rejects_non_finite_floats_on_the_wire(bad):
 
 
 def test_rejects_invalid_utf8_and_control_characters():
-    reject(bytes.fromhex("c5 01 01 0100 02 02 c328"), "not valid UTF-8")
-    reject(bytes.fromhex("c5 01 01 0100 02 03 61 0a 62"), "control characters")
-    reject(bytes.fromhex("c5 01 0d 02 edb080"), "UTF-8")  # encoded lone surrogate U+DC00
+    reject(bytes.fromhex(HELLO_HEAD + "02 c328"), "not valid UTF-8")
+    reject(bytes.fromhex(HELLO_HEAD + "03 61 0a 62"), "control characters")
+    reject(bytes.fromhex("c5 02 0d 02 edb080"), "UTF-8")  # encoded lone surrogate U+DC00
 
 
 def test_rejects_out_of_range_enum():
-    reject(bytes.fromhex("c5 01 01 0100 03 01 61"), "not a Role")
-    reject(bytes.fromhex("c5 01 01 0100 00 01 61"), "not a Role")
+    reject(bytes.fromhex("c5 02 01 0200 03" + "11" * 16 + "01 61"), "not a Role")
+    reject(bytes.fromhex("c5 02 01 0200 00" + "11" * 16 + "01 61"), "not a Role")
 
 
 def test_rejects_non_rotation_quaternion():
@@ -173,14 +180,14 @@ def test_rejects_inconsistent_scene_offer():
 
 
 def test_rejects_empty_peer_name_and_zero_size_image():
-    reject(bytes.fromhex("c5 01 01 0100 02 00"), "allowed 1..64")
+    reject(bytes.fromhex(HELLO_HEAD + "00"), "allowed 1..64")
     good = encode(pose())
     reject(good[:-4] + struct.pack("<HH", 0, 480), r"outside \[1, 65535\]")
 
 
 def test_decode_rejects_non_bytes():
     with pytest.raises(CodecError):
-        decode("c50101")  # type: ignore[arg-type]
+        decode("c50201")  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ rejections (construct/encode)
@@ -189,9 +196,10 @@ def test_decode_rejects_non_bytes():
     lambda: pose(cx=1e39),  # overflows float32
     lambda: pose(quaternion=(0.9, 0.0, 0.0, 0.0)), lambda: pose(fy=-1.0),
     lambda: pose(position=(0.0, 0.0)), lambda: pose(seq=-1), lambda: pose(seq=1 << 32),
-    lambda: pose(width=True), lambda: Hello(1, "x" * 65, Role.VIEWER),
-    lambda: Hello(1, "a\x1b[2J", Role.VIEWER), lambda: Hello(1, "\ud800", Role.VIEWER),
-    lambda: Hello(1, "a", 3), lambda: SceneChunk(0, b""),
+    lambda: pose(width=True), lambda: Hello(2, "x" * 65, Role.VIEWER, CID),
+    lambda: Hello(2, "a\x1b[2J", Role.VIEWER, CID), lambda: Hello(2, "\ud800", Role.VIEWER, CID),
+    lambda: Hello(2, "a", 3, CID), lambda: Hello(2, "a", Role.VIEWER, b"short"),
+    lambda: Hello(2, "a", Role.VIEWER, "zz" * 16), lambda: Welcome(""), lambda: SceneChunk(0, b""),
     lambda: SceneChunk(0, b"x" * (CHUNK_BYTES + 1)),
     lambda: SceneOffer(b"short", 1, 1, "x"), lambda: SceneOffer(SHA, 0, 0, "x"),
     lambda: Bye("é" * 101), lambda: Ping(1.5, 0),
@@ -216,7 +224,9 @@ unit_q = st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 4).filter(
     lambda q: tuple(x / math.sqrt(sum(y * y for y in q)) for x in q))
 sizes = st.integers(1, 10**9)
 messages = st.one_of(
-    st.builds(Hello, st.integers(0, 65535), names, st.sampled_from(Role)),
+    st.builds(Hello, st.integers(0, 65535), names, st.sampled_from(Role),
+              st.binary(min_size=16, max_size=16)),
+    st.builds(Welcome, names),
     st.builds(Pose, u32, u64, u32, st.tuples(f32, f32, f32), unit_q,
               st.floats(0.5, 1e5, width=32), st.floats(0.5, 1e5, width=32), f32, f32,
               st.integers(1, 65535), st.integers(1, 65535)),

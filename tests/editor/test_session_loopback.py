@@ -254,3 +254,72 @@ def test_bench_session_writes_the_keys(tmp_path: Path) -> None:
         IceServer("turn:10.0.0.1:3478", "u", "p"),)
     host = parser.parse_args(["host", "proj", "--mailbox", "ws://127.0.0.1:1/v1"])
     assert host.project == "proj" and host.mailbox == "ws://127.0.0.1:1/v1"
+
+
+SOAK_S = float(os.environ.get("CLOUDSTUDIO_SESSION_SOAK_S", "20"))
+
+
+@pytest.mark.slow  # 16 aiortc viewers on 2 shared cores: ~20-40 s to join, then SOAK_S
+def test_sixteen_viewers_with_one_name_stay_connected(tmp_path: Path) -> None:
+    """Issue 21: viewers were identified by name, so two default names evicted each other
+    forever (8 viewers: 217 reconnects in 30 s). Now 16 viewers all called "viewer" keep their
+    links for SOAK_S seconds (20 by default; CLOUDSTUDIO_SESSION_SOAK_S=300 is the issue's
+    5-minute target) with 0 drops and 0 reconnects, each under its own label."""
+    data = pack_scene(make_project(tmp_path))
+    scene = BytesScene(data, "room")
+    n = 16
+
+    async def main() -> None:
+        mailbox = await LocalMailbox().start()
+        hlog = Log()
+        host = HostSession(scene, mailbox_url=mailbox.url, transport=LOOPBACK,
+                           config=SessionConfig(max_viewers=n), on_effect=hlog.append)
+        host.start()
+        cache = SceneCache(tmp_path / "cache")
+        cache.put(scene.sha256, data)  # the soak is about identity, not 16 scene transfers
+        viewers, logs = [], []
+        for i in range(n):
+            code = await host.invite()
+            logs.append(Log())
+            viewers.append(ViewerSession(code, name="viewer", mailbox_url=mailbox.url,
+                                         transport=LOOPBACK, cache=cache,
+                                         out_dir=tmp_path / f"out{i}", on_effect=logs[-1].append))
+        stop = asyncio.Event()
+
+        async def camera() -> None:  # 10 Hz is enough here: a still camera is re-sent anyway
+            x = 0.0
+            while not stop.is_set():
+                x += 0.01
+                host.local_pose(pose(x))
+                await asyncio.sleep(0.1)
+
+        streamer = asyncio.ensure_future(camera())
+        for v in viewers:  # one at a time: 16 DTLS handshakes at once starve 2 cores
+            await v.join()
+            await until(lambda v=v: v.machine.state is ViewerState.FOLLOWING, 30.0, "following")
+        assert_loopback_only(host, *viewers)
+        labels = sorted(v.machine.label for v in viewers)
+        assert labels == sorted(["viewer"] + [f"viewer ({k})" for k in range(2, n + 1)])
+        assert len({v.machine.client_id for v in viewers}) == n
+
+        bad = ("reconnecting", "reconnected", "gave_up", "host_left", "join_failed")
+        shown_before = [len(lg.shown()) for lg in logs]
+        t_end = time.monotonic() + SOAK_S
+        while time.monotonic() < t_end:
+            await asyncio.sleep(0.5)
+            assert [v.machine.state for v in viewers] == [ViewerState.FOLLOWING] * n
+            assert not [k for lg in logs for k, _ in lg.notes() if k in bad]
+            assert not [k for k, _ in hlog.notes() if k in ("dropped", "rejoined", "left")]
+        assert host.offers_received == n  # one offer each: nobody reconnected
+        streaming = [s for s in host.machine.slots.values() if s.state.value == "streaming"]
+        assert len(streaming) == n
+        assert all(len(lg.shown()) > k for lg, k in zip(logs, shown_before))  # still mirrored
+
+        stop.set()
+        await streamer
+        await host.stop()
+        for v in viewers:
+            await v.leave()
+        await mailbox.stop()
+
+    asyncio.run(main())

@@ -11,8 +11,9 @@ from hypothesis import strategies as st
 
 from cloudstudio.editor.session import host_machine, viewer_machine
 from cloudstudio.editor.session.codec import (
-    CHUNK_BYTES, Bye, ControlState, GrantControl, Hello, Ping, Pong, Pose, ReleaseControl,
-    RequestControl, Role, SceneAck, SceneChunk, SceneHave, SceneOffer, encode)
+    CHUNK_BYTES, PROTOCOL_VERSION, Bye, ControlState, GrantControl, Hello, Ping, Pong, Pose,
+    ReleaseControl, RequestControl, Role, SceneAck, SceneChunk, SceneHave, SceneOffer, Welcome,
+    encode)
 from cloudstudio.editor.session.host_machine import HostMachine, SlotState
 from cloudstudio.editor.session.machines import (
     AskControl, Broadcast, BytesScene, CancelTimer, ClockEstimate, CloseConnection, Connected,
@@ -28,6 +29,18 @@ OFFER = SceneOffer(SHA, 40960, 3, "room")
 CHUNKS = [SceneChunk(i, DATA[i * CHUNK_BYTES:(i + 1) * CHUNK_BYTES]) for i in range(3)]
 CFG = SessionConfig(window_chunks=2, ack_every_chunks=2)
 V = Role.VIEWER
+P = PROTOCOL_VERSION
+HOST_HELLO = Hello(P, "host", Role.HOST, bytes(16))
+ID_B = bytes(range(100, 116))  # a second client id
+
+
+def vid(name: str) -> bytes:
+    """The fixed client id of the test viewer called `name` (one id per name in these tests)."""
+    return hashlib.sha256(name.encode()).digest()[:16]
+
+
+def hello(name: str, client_id: bytes | None = None) -> Hello:
+    return Hello(P, name, V, vid(name) if client_id is None else client_id)
 
 
 class FakeClock:
@@ -70,10 +83,10 @@ def make_host(policy=None, **cfg) -> tuple[HostMachine, FakeClock]:
     return host, clock
 
 
-def stream_viewer(host: HostMachine, conn: str, name: str) -> None:
+def stream_viewer(host: HostMachine, conn: str, name: str, client_id: bytes | None = None) -> None:
     """Bring a viewer with the scene cached to STREAMING (effects checked elsewhere)."""
     host.handle(Connected(conn))
-    host.handle(Received(conn, Hello(1, name, V)))
+    host.handle(Received(conn, hello(name, client_id)))
     host.handle(Received(conn, SceneHave(SHA)))
     assert host.slots[conn].state is SlotState.STREAMING
 
@@ -81,13 +94,13 @@ def stream_viewer(host: HostMachine, conn: str, name: str) -> None:
 def make_viewer(cache=None, **cfg) -> tuple[ViewerMachine, FakeClock]:
     clock = FakeClock()
     return ViewerMachine("ana", clock, cache or RecordingCache(),
-                         dataclasses.replace(CFG, **cfg)), clock
+                         dataclasses.replace(CFG, **cfg), client_id=vid("ana")), clock
 
 
 def following_viewer(**cfg) -> tuple[ViewerMachine, FakeClock]:
     """A viewer that joined with the scene cached, is FOLLOWING the host at epoch 1."""
     viewer, clock = make_viewer(RecordingCache({SHA}), **cfg)
-    for ev in (Join(), Connected("c1"), Received("c1", Hello(1, "host", Role.HOST)),
+    for ev in (Join(), Connected("c1"), Received("c1", HOST_HELLO), Received("c1", Welcome("ana")),
                Received("c1", OFFER), Received("c1", ControlState(1, "host"))):
         viewer.handle(ev)
     assert viewer.state is ViewerState.FOLLOWING
@@ -108,8 +121,9 @@ def test_host_join_scene_and_streaming_effects():
     host, clock = make_host()
     assert host.handle(Share()) == [StartTimer("tick", 0.5), Notify("sharing")]
     assert host.handle(Connected("c1")) == [StartTimer("hello:c1", 5.0)]
-    assert host.handle(Received("c1", Hello(1, "ana", V))) == [
-        CancelTimer("hello:c1"), SendTo("c1", Hello(1, "host", Role.HOST)), SendTo("c1", OFFER)]
+    assert host.handle(Received("c1", hello("ana"))) == [
+        CancelTimer("hello:c1"), SendTo("c1", HOST_HELLO), SendTo("c1", Welcome("ana")),
+        SendTo("c1", OFFER)]
     # window of 2 chunks beyond the ack: ack 0 -> chunks 0, 1; ack 1 -> chunk 2 (1 + 2 = 3)
     assert host.handle(Received("c1", SceneAck(SHA, 0))) == [
         SendTo("c1", CHUNKS[0]), SendTo("c1", CHUNKS[1])]
@@ -134,8 +148,8 @@ def test_viewer_join_scene_and_following_effects():
     cache = RecordingCache()
     viewer, clock = make_viewer(cache)
     assert viewer.handle(Join()) == [StartTimer("join", 10.0)]
-    assert viewer.handle(Connected("c1")) == [SendTo("c1", Hello(1, "ana", V))]
-    assert viewer.handle(Received("c1", Hello(1, "host", Role.HOST))) == [
+    assert viewer.handle(Connected("c1")) == [SendTo("c1", hello("ana"))]
+    assert viewer.handle(Received("c1", HOST_HELLO)) == [
         SendTo("c1", Ping(1, 1000)), StartTimer("tick", 0.5)]
     assert viewer.handle(Received("c1", OFFER)) == [
         CancelTimer("join"), SendTo("c1", SceneAck(SHA, 0)), SceneProgress(0, 40960)]
@@ -162,7 +176,7 @@ def test_viewer_with_cached_scene_skips_the_transfer():
     viewer, _ = make_viewer(RecordingCache({SHA}))
     viewer.handle(Join())
     viewer.handle(Connected("c1"))
-    viewer.handle(Received("c1", Hello(1, "host", Role.HOST)))
+    viewer.handle(Received("c1", HOST_HELLO))
     assert viewer.handle(Received("c1", OFFER)) == [
         CancelTimer("join"), SendTo("c1", SceneHave(SHA)), SceneReady(SHA, None)]
 
@@ -306,9 +320,9 @@ def test_host_keeps_a_dropped_viewers_place_and_takes_it_back():
         LeaderChanged("host", 3), Notify("dropped", ("ana", "30"))]
     assert host.slots["c1"].state is SlotState.DISCONNECTED
     assert host.handle(Connected("c3")) == [StartTimer("hello:c3", 5.0)]
-    assert host.handle(Received("c3", Hello(1, "ana", V))) == [
-        CancelTimer("hello:c3"), CancelTimer("grace:c1"), SendTo("c3", Hello(1, "host", Role.HOST)),
-        SendTo("c3", OFFER)]
+    assert host.handle(Received("c3", hello("ana"))) == [
+        CancelTimer("hello:c3"), CancelTimer("grace:c1"), SendTo("c3", HOST_HELLO),
+        SendTo("c3", Welcome("ana")), SendTo("c3", OFFER)]
     assert "c1" not in host.slots
     assert host.handle(Received("c3", SceneHave(SHA))) == [
         SendTo("c3", ControlState(3, "host")), Notify("rejoined", ("ana",))]
@@ -341,9 +355,9 @@ def test_host_replaces_a_live_connection_by_the_same_viewers_new_one():
     host.handle(Share())
     stream_viewer(host, "c1", "ana")
     host.handle(Connected("c2"))
-    assert host.handle(Received("c2", Hello(1, "ana", V))) == [
-        CancelTimer("hello:c2"), CloseConnection("c1"), SendTo("c2", Hello(1, "host", Role.HOST)),
-        SendTo("c2", OFFER)]
+    assert host.handle(Received("c2", hello("ana"))) == [
+        CancelTimer("hello:c2"), CloseConnection("c1"), SendTo("c2", HOST_HELLO),
+        SendTo("c2", Welcome("ana")), SendTo("c2", OFFER)]
     assert list(host.slots) == ["c2"]
 
 
@@ -355,9 +369,9 @@ def test_viewer_rejoins_after_transport_loss():
     assert viewer.handle(Received("c1", cam(epoch=1))) == [
         Ignored("Received from old connection 'c1'")]
     assert viewer.handle(TimerFired("rejoin")) == [Reconnect(), StartTimer("join", 4.0)]
-    assert viewer.handle(Connected("c7")) == [SendTo("c7", Hello(1, "ana", V))]
+    assert viewer.handle(Connected("c7")) == [SendTo("c7", hello("ana"))]
     clock.t = 1300
-    assert viewer.handle(Received("c7", Hello(1, "host", Role.HOST))) == [
+    assert viewer.handle(Received("c7", HOST_HELLO)) == [
         SendTo("c7", Ping(2, 1300)), StartTimer("tick", 0.5)]
     assert viewer.handle(Received("c7", OFFER)) == [
         CancelTimer("join"), Notify("reconnected"), SendTo("c7", SceneHave(SHA))]
@@ -367,13 +381,13 @@ def test_viewer_rejoins_after_transport_loss():
 
 def test_viewer_resumes_a_scene_transfer_after_rejoin():
     viewer, _ = make_viewer()
-    for ev in (Join(), Connected("c1"), Received("c1", Hello(1, "host", Role.HOST)),
+    for ev in (Join(), Connected("c1"), Received("c1", HOST_HELLO),
                Received("c1", OFFER), Received("c1", CHUNKS[0])):
         viewer.handle(ev)
     viewer.handle(Lost("c1"))
     viewer.handle(TimerFired("rejoin"))
     viewer.handle(Connected("c2"))
-    viewer.handle(Received("c2", Hello(1, "host", Role.HOST)))
+    viewer.handle(Received("c2", HOST_HELLO))
     assert viewer.handle(Received("c2", OFFER)) == [
         CancelTimer("join"), Notify("reconnected"), SendTo("c2", SceneAck(SHA, 1)),
         SceneProgress(16384, 40960)]
@@ -383,7 +397,7 @@ def test_viewer_resumes_a_scene_transfer_after_rejoin():
     host, _ = make_host()
     host.handle(Share())
     host.handle(Connected("c2"))
-    host.handle(Received("c2", Hello(1, "ana", V)))
+    host.handle(Received("c2", hello("ana")))
     assert host.handle(Received("c2", SceneAck(SHA, 1))) == [
         SendTo("c2", CHUNKS[1]), SendTo("c2", CHUNKS[2])]
 
@@ -420,7 +434,7 @@ def test_join_timeout_with_ice_stuck_after_hello():
     viewer, _ = make_viewer()
     viewer.handle(Join())
     viewer.handle(Connected("c1"))
-    viewer.handle(Received("c1", Hello(1, "host", Role.HOST)))
+    viewer.handle(Received("c1", HOST_HELLO))
     assert viewer.handle(TimerFired("join")) == [
         Notify("join_failed"), CloseConnection("c1"), CancelTimer("tick")]
     assert viewer.handle(Received("c1", OFFER)) == [Ignored("SceneOffer while failed")]
@@ -445,7 +459,7 @@ def test_host_rejects_malformed_and_illegal_messages_without_crashing():
         ProtocolViolation("c1", "malformed message: wrong magic byte 0x67")]
     assert host.handle(Received("c1", cam(epoch=1))) == [
         ProtocolViolation("c1", "Pose not expected while connecting")]
-    host.handle(Received("c1", Hello(1, "ana", V)))
+    host.handle(Received("c1", hello("ana")))
     assert host.handle(Received("c1", SceneAck(b"\x00" * 32, 0))) == [
         ProtocolViolation("c1", "SceneAck names another scene")]
     # the 4th violation (max 3) expels the viewer
@@ -459,7 +473,7 @@ def test_host_checks_scene_acks_and_stream_only_messages():
     host, _ = make_host()
     host.handle(Share())
     host.handle(Connected("c1"))
-    host.handle(Received("c1", Hello(1, "ana", V)))
+    host.handle(Received("c1", hello("ana")))
     host.handle(Received("c1", SceneAck(SHA, 2)))
     assert host.handle(Received("c1", SceneAck(SHA, 1))) == [
         ProtocolViolation("c1", "SceneAck went back from 2 to 1")]
@@ -471,9 +485,9 @@ def test_host_checks_scene_acks_and_stream_only_messages():
 
 
 @pytest.mark.parametrize("hello,reason", [
-    (Hello(1, "ana", Role.HOST), "expected a viewer"),
-    (Hello(2, "ana", V), "protocol 2; the host speaks 1"),
-    (Hello(1, "host", V), "that name is the host's"),
+    (Hello(P, "ana", Role.HOST, vid("ana")), "expected a viewer"),
+    (Hello(P + 1, "ana", V, vid("ana")), f"protocol {P + 1}; the host speaks {P}"),
+    (Hello(P, "ana", V, bytes(16)), "a viewer needs a client id"),
 ])
 def test_host_refuses_bad_hellos(hello, reason):
     host, _ = make_host()
@@ -511,7 +525,7 @@ def test_viewer_rejects_illegal_sequences():
     viewer.handle(Connected("c1"))
     assert viewer.handle(Received("c1", OFFER)) == [
         ProtocolViolation("c1", "SceneOffer before the host's Hello")]
-    viewer.handle(Received("c1", Hello(1, "host", Role.HOST)))
+    viewer.handle(Received("c1", HOST_HELLO))
     viewer.handle(Received("c1", OFFER))
     assert viewer.handle(Received("c1", CHUNKS[1])) == [
         ProtocolViolation("c1", "scene chunk 1 arrived, expected 0")]
@@ -520,14 +534,14 @@ def test_viewer_rejects_illegal_sequences():
     assert viewer.handle(Received("c1", cam(epoch=1))) == [
         ProtocolViolation("c1", "Pose not expected while receiving_scene")]
     assert viewer.handle(Follow()) == [Ignored("Follow while receiving_scene")]
-    assert viewer.receive_bytes("c1", b"\xc5\x01\x63") == [
+    assert viewer.receive_bytes("c1", b"\xc5\x02\x63") == [
         ProtocolViolation("c1", "malformed message: unknown message tag 99")]
     assert viewer.state is ViewerState.RECEIVING_SCENE
 
 
 def test_viewer_refuses_a_corrupt_scene():
     viewer, _ = make_viewer()
-    for ev in (Join(), Connected("c1"), Received("c1", Hello(1, "host", Role.HOST)),
+    for ev in (Join(), Connected("c1"), Received("c1", HOST_HELLO),
                Received("c1", OFFER), Received("c1", CHUNKS[0]), Received("c1", CHUNKS[1])):
         viewer.handle(ev)
     bad = SceneChunk(2, b"\x00" * 8192)
@@ -539,7 +553,7 @@ def test_viewer_refuses_a_corrupt_scene():
 
 def test_viewer_refuses_an_oversize_scene_and_an_incompatible_host():
     viewer, _ = make_viewer(max_scene_bytes=40000)
-    for ev in (Join(), Connected("c1"), Received("c1", Hello(1, "host", Role.HOST))):
+    for ev in (Join(), Connected("c1"), Received("c1", HOST_HELLO)):
         viewer.handle(ev)
     assert viewer.handle(Received("c1", OFFER)) == [
         CancelTimer("join"), SendTo("c1", Bye("scene too large")),
@@ -547,9 +561,9 @@ def test_viewer_refuses_an_oversize_scene_and_an_incompatible_host():
     other, _ = make_viewer()
     other.handle(Join())
     other.handle(Connected("c1"))
-    assert other.handle(Received("c1", Hello(3, "host", Role.HOST))) == [
-        SendTo("c1", Bye("host protocol 3, ours 1")),
-        Notify("incompatible", ("host protocol 3, ours 1",)), CloseConnection("c1"),
+    assert other.handle(Received("c1", Hello(P + 1, "host", Role.HOST, bytes(16)))) == [
+        SendTo("c1", Bye(f"host protocol {P + 1}, ours {P}")),
+        Notify("incompatible", (f"host protocol {P + 1}, ours {P}",)), CloseConnection("c1"),
         CancelTimer("join")]
 
 
@@ -643,8 +657,8 @@ def test_leaders_resend_a_still_camera():
 def _events(pose_epochs=st.integers(0, 4)):
     conns = st.sampled_from(["c1", "c2", "c3"])
     msgs = st.one_of(
-        st.just(Hello(1, "ana", V)), st.just(Hello(1, "bo", V)), st.just(Hello(1, "host",
-                                                                                Role.HOST)),
+        st.just(hello("ana")), st.just(hello("bo")), st.just(HOST_HELLO),
+        st.just(Welcome("ana")), st.just(Welcome("bo")), st.just(hello("ana", ID_B)),
         st.just(OFFER), st.sampled_from(CHUNKS), st.builds(SceneAck, st.just(SHA),
                                                            st.integers(0, 5)),
         st.just(SceneHave(SHA)), st.builds(RequestControl, st.integers(0, 4)),
