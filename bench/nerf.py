@@ -8,7 +8,12 @@ Scenes and resolution (the JSON's "resolution" is the [width, height] trained an
 - ``figurine`` (../shared/data/figurine, transforms_{train,test}.json via
   ``load_transforms_json``): its own split, 88 train / 22 test (val is the same frames);
   OpenCV distortion is removed at load by ``nerf.data.RayDataset`` (``undistort_image``).
-Real scenes default to ``--image-scale 0.5`` (cup 400x300, figurine 400x400).
+- real rooms (``bench/real_rooms.py`` ``ROOMS``: room_video, real_estate_room, llff_room,
+  indoor_hall): staged outside the repository (``--data DIR`` or ``$CLOUDSTUDIO_REAL_ROOMS``),
+  every 8th image by sorted name held out; room_video is ingested into WORK first (reused when
+  WORK holds it). The JSON's "source" names the repository and commit the data came from.
+Real scenes default to ``--image-scale 0.5`` (cup 400x300, figurine 400x400; the rooms 480x270,
+llff_room 498x373), room_video to 1 (its frames are 848x364).
 
 Training: the project's Trainer, early stop off (a benchmark spends its whole budget).
 Warm-up: before timing, ``Trainer.warm_up()`` runs one untimed forward + backward (the C++
@@ -63,6 +68,9 @@ import numpy as np
 PRESETS = ("nerfacto", "cpu-fast", "big")
 REAL_SCENES = ("cup", "figurine")
 REAL_SCALE = 0.5
+# the shared data README's sources of cup and figurine (short commits as it gives them)
+REAL_SOURCES = {"cup": {"repository": "kwrous/final_tensorf", "commit": "85c25f1"},
+                "figurine": {"repository": "lambkin108/TensoRF_mydata", "commit": "7df228d"}}
 CURVE_POINTS = 20  # periodic evaluations over the budget (plus one at the end)
 RENDER_SIZES = ((80, 60), (320, 240), (640, 480))
 PREVIEW_SIZE = (80, 60)  # also rendered at quality "preview" (render_ms "80x60_preview")
@@ -75,7 +83,8 @@ def add_parser(bench_subparsers) -> None:
                                     description="Train the radiance field on a scene and report held-out PSNR "
                                     "and SSIM, throughput, render times and a PSNR-against-time curve.")
     p.add_argument("--scene", default="bench-room",
-                   help="bench-room (default), cup, figurine, or a synthetic scene name (demo, room-<layout>-<seed>)")
+                   help="bench-room (default), cup, figurine, a real room (room_video, real_estate_room, "
+                        "llff_room, indoor_hall: bench/real_rooms.py), or a synthetic scene name (demo, room-<layout>-<seed>)")
     p.add_argument("--preset", choices=PRESETS, default="cpu-fast")
     p.add_argument("--minutes", type=float, default=5.0, help="training-time budget in minutes (default 5)")
     p.add_argument("--max-steps", type=int, default=None, help="also stop after this many steps")
@@ -93,7 +102,9 @@ def add_parser(bench_subparsers) -> None:
     p.add_argument("--png", default=None, help="draw PSNR against training time here")
     p.add_argument("--work", default=None, help="working folder (kept; a synthetic scene is reused from it); "
                    "default a temporary folder, deleted at the end")
-    p.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data)")
+    p.add_argument("--data", default=None, help="folder of the shared data (default ../shared/data); for a "
+                   "real room other than room_video: the folder of staged rooms (default $CLOUDSTUDIO_REAL_ROOMS, "
+                   "else realrooms beside the shared data)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--compute", choices=("auto", "fixed"), default="auto",
                    help="auto (default): this machine's calibrated compute plan, as `cloudstudio train` uses; "
@@ -123,9 +134,12 @@ def add_parser(bench_subparsers) -> None:
 def load_scene(name: str, work: Path, data_dir: Path | None, overrides: dict):
     """-> (SceneData, train indices, test indices, split description)."""
     from cloudstudio.bench.data import data_dir as shared_data_dir
+    from cloudstudio.bench.real_rooms import is_real_room, load_room
     from cloudstudio.io.dataset import load_colmap_model, load_transforms_json
     from cloudstudio.io.errors import InputError
 
+    if is_real_room(name):
+        return load_room(name, data_dir, work)
     if name in REAL_SCENES:
         root = (data_dir or shared_data_dir()) / name
         if not root.is_dir():
@@ -139,6 +153,29 @@ def load_scene(name: str, work: Path, data_dir: Path | None, overrides: dict):
     scene = load_transforms_json(folder / "transforms.json")
     scene.train_indices, scene.test_indices = train_idx, test_idx
     return scene, train_idx, test_idx, "the generator's held-out views (gt.json test_indices)"
+
+
+def is_real(name: str) -> bool:
+    """cup, figurine or a registered real room (bench/real_rooms.py)."""
+    from cloudstudio.bench.real_rooms import is_real_room
+    return name in REAL_SCENES or is_real_room(name)
+
+
+def default_scale(name: str) -> float:
+    """The default --image-scale: the room's own (bench/real_rooms.py), REAL_SCALE for cup and
+    figurine, 1 for synthetic scenes."""
+    from cloudstudio.bench.real_rooms import ROOMS
+    if name in ROOMS:
+        return ROOMS[name].image_scale
+    return REAL_SCALE if name in REAL_SCENES else 1.0
+
+
+def source_record(name: str) -> dict | None:
+    """Where a real scene's data came from (repository, commit), None for synthetic scenes."""
+    from cloudstudio.bench.real_rooms import ROOMS
+    if name in ROOMS:
+        return ROOMS[name].source_record()
+    return REAL_SOURCES.get(name)
 
 
 def synthetic_folder(work: Path, name: str, overrides: dict) -> tuple[Path, list[int], list[int]]:
@@ -330,7 +367,7 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
         raise InputError("bench nerf needs a budget.", "Pass --minutes and/or --max-steps.")
     work = Path(args.work)
     source_sha = nerf_source_sha()  # before training: the files may change while a long run goes on
-    scale = args.image_scale if args.image_scale is not None else (REAL_SCALE if args.scene in REAL_SCENES else 1.0)
+    scale = args.image_scale if args.image_scale is not None else default_scale(args.scene)
     scene, train_idx, test_idx, split = load_scene(args.scene, work, Path(args.data) if args.data else None,
                                                    dict(scene_overrides or {}))
     train, held = build_datasets(scene, train_idx, test_idx, scale)
@@ -376,6 +413,7 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
               "preset_config": dataclasses.asdict(trainer.cfg.model), "nerf_source_sha256": source_sha,
               "load": {"before": load_before, "after_ours": _loadavg()},
               "machine": machine, "compute": compute, "compute_plan": trainer.plan.to_dict()}
+    result["source"] = source_record(args.scene)
     result["method"] = trainer.cfg.method
     result["depth_loss_mult"] = trainer.cfg.model.losses.depth_loss_mult
     if gt_depth is not None:
@@ -384,7 +422,7 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
         result["at_minutes"] = at_minutes
     if not getattr(args, "no_render_times", False):
         result["render_ms"] = render_times(trainer, scene, test_idx)
-    if getattr(args, "keep_model", False) and args.scene not in REAL_SCENES:
+    if getattr(args, "keep_model", False) and not is_real(args.scene):
         trainer.model_dir = work / "scene" / "model"
         trainer.save()
         print(f"Kept the model in {trainer.model_dir}", file=sys.stderr)
@@ -398,7 +436,7 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
 def _gt_depths(work: Path, scene: str, test_idx: list[int]) -> list[np.ndarray] | None:
     """Ground-truth z-depth (metres) of a synthetic scene's held-out views, None for real ones."""
     folder = work / "scene"
-    if scene in REAL_SCENES or not (folder / "gt.json").is_file():
+    if is_real(scene) or not (folder / "gt.json").is_file():
         return None
     return [np.load(folder / "depth" / f"{i:05d}.npy").astype(np.float32) for i in test_idx]
 
