@@ -217,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_segment(sub)
     from cloudstudio.segmentation.export_cli import add_parsers as add_export
     add_export(sub)
+    from cloudstudio.editor.edit_cli import add_parsers as add_edit
+    add_edit(sub)
     from cloudstudio.editor.session.cli_commands import add_parsers as add_session
     add_session(sub)
     from cloudstudio.editor.ui.cli_commands import add_parsers as add_editor

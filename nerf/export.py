@@ -108,10 +108,14 @@ def require_model(project: Path | str) -> Path:
 
 
 def load_trained(project: Path | str, device: str = "auto"):
-    """TrainedModel of PROJECT/model, or InputError naming the missing checkpoint."""
+    """TrainedModel of the model PROJECT shows now (the newest applied edit's checkpoint,
+    nerf.edit.active, else PROJECT/model), or InputError naming the missing checkpoint."""
+    from cloudstudio.nerf.edit.active import active_checkpoint
     from cloudstudio.nerf.render_api import TrainedModel
 
-    return TrainedModel.load(require_model(project), device)
+    model_dir = require_model(project)
+    edited = active_checkpoint(project)
+    return TrainedModel.load(model_dir, device) if edited is None else TrainedModel.load_file(edited, device)
 
 
 def project_cameras(project: Path | str, views: int | None = None) -> list[tuple]:

@@ -30,9 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import torch
-
-from cloudstudio.nerf.losses import ds_nerf_depth_loss
+# torch loads inside the functions: the CLI reads ReoptConfig's defaults while building `--help`
 
 
 @dataclass
@@ -45,6 +43,8 @@ class ChangedPixels:
     depth: torch.Tensor
 
     def __post_init__(self) -> None:
+        import torch
+
         p = self.flat.shape[0]
         if self.flat.shape != (p,) or self.rgb.shape != (p, 3) or self.depth.shape != (p,):
             raise ValueError(f"changed pixels need flat (P,), rgb (P, 3), depth (P,); got "
@@ -89,7 +89,10 @@ class ReoptResult:
     changed_pixels: int
 
 
-def _unchanged_sampler(num_pixels: int, changed: torch.Tensor) -> Callable[[int, torch.Generator], torch.Tensor]:
+def _unchanged_sampler(num_pixels: int, changed):
+    """draw(n, generator) -> (n,) global pixel indices outside ``changed``."""
+    import torch
+
     keep = torch.ones(num_pixels, dtype=torch.bool)
     keep[changed] = False
     pool = torch.nonzero(keep).squeeze(1)
@@ -97,7 +100,11 @@ def _unchanged_sampler(num_pixels: int, changed: torch.Tensor) -> Callable[[int,
 
 
 def _step_loss(model, data, changed: ChangedPixels, empty: torch.Tensor | None, cfg: ReoptConfig,
-               n_changed: int, n_replay: int, draw_replay, gen: torch.Generator, sample_gen, device):
+               n_changed: int, n_replay: int, draw_replay, gen, sample_gen, device):
+    import torch
+
+    from cloudstudio.nerf.losses import ds_nerf_depth_loss
+
     pick = torch.randint(0, max(len(changed), 1), (n_changed,), generator=gen)
     flat = torch.cat([changed.flat[pick], draw_replay(n_replay, gen)])
     batch = data.rays_of_pixels(flat).to(device)
@@ -129,6 +136,8 @@ def reoptimise(model, data, changed: ChangedPixels, empty: torch.Tensor | None =
     trained on) towards ``changed`` while emptying ``empty`` (Q, 3) model-frame points; see the
     module docstring. ``start_step`` is the model's training step (the proposal schedule's
     position). Returns the run's ReoptResult; the model is left in eval mode."""
+    import torch
+
     t0 = time.perf_counter()
     if len(changed) == 0 and (empty is None or len(empty) == 0):
         return ReoptResult(0, 0.0, "nothing_changed", None, 0)

@@ -1,0 +1,39 @@
+"""Which model a project shows now: the newest applied edit's checkpoint, else the base model.
+
+project.json's "edits" list (editor/commands.py format) holds the applied edit records oldest
+first; a record the nerf side has applied carries "checkpoint", a project-relative path to the
+edited field's state file (PROJECT/edits/NNNN-op-ID/checkpoint.pt). Undo pops a record, so the
+newest remaining checkpoint (or PROJECT/model/checkpoint.pt) is what render and export load.
+Read here without editor/ (the layering: nerf reads the JSON, editor owns the records).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def active_checkpoint(project: Path | str) -> Path | None:
+    """The edited field's state file to load for PROJECT, or None for the base model (no
+    project.json, no applied edit with a checkpoint). A named file that is missing, or a path that
+    leaves the project, is a ProjectError (never silently the base model)."""
+    from cloudstudio.io.errors import ProjectError
+
+    root = Path(project)
+    path = root / "project.json"
+    if not path.is_file():
+        return None
+    try:
+        edits = json.loads(path.read_text(encoding="utf-8")).get("edits", [])
+    except (OSError, ValueError, AttributeError):
+        return None  # Project.open reports a damaged project.json where it matters
+    for record in reversed(edits if isinstance(edits, list) else []):
+        rel = record.get("checkpoint") if isinstance(record, dict) else None
+        if isinstance(rel, str) and rel:
+            target = (root / rel).resolve()
+            if root.resolve() not in target.parents or not target.is_file():
+                raise ProjectError(f"The edit checkpoint '{rel}' named in '{path}' is missing or outside the "
+                                   "project.", "Undo that edit (`cloudstudio object PROJECT undo`) or restore "
+                                   "the project's edits folder.")
+            return target
+    return None
