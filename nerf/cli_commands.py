@@ -313,7 +313,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     from cloudstudio.io.project import check_output_file
     check_output_file(out, getattr(args, "force", False), project)
     intr, c2w = _camera(args, project)
-    tm = TrainedModel.load(project / "model", args.device)
+    from cloudstudio.nerf.edit.active import active_checkpoint
+    edited = active_checkpoint(project)  # the newest applied edit's field, else the base model
+    tm = TrainedModel.load(project / "model", args.device) if edited is None else TrainedModel.load_file(edited, args.device)
     if args.scale != 1.0:
         intr = intr.scaled(args.scale)
     view = render_view(tm, intr, c2w)
