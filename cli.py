@@ -2,7 +2,9 @@
 
 Kept import-light: each subcommand imports its module when it runs, so `cloudstudio --help`
 answers instantly. User-input problems (cloudstudio.io.errors.UserError) print what went wrong
-and what to do, and exit with status 2; Ctrl-C exits 130 and leaves no half-written project.
+and what to do, and exit with status 2; Ctrl-C exits 130 within 3 s and leaves no half-written
+project (io.interrupt: a command stuck in a native call is ended at the deadline; every write is
+atomic).
 """
 
 from __future__ import annotations
@@ -243,8 +245,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return code
         parser.print_help()
         return 0
+    from cloudstudio.io.interrupt import install as stop_on_ctrl_c
     try:
-        return func(args)
+        with stop_on_ctrl_c():  # Ctrl-C: exit 130 within 3 s, whatever the command is doing
+            return func(args)
     except UserError as exc:
         print(f"\nError: {exc}", file=sys.stderr)
         return 2

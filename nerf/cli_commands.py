@@ -9,8 +9,11 @@ prints and handles Ctrl-C.
 train: the preset defaults to cpu-fast on a CPU and nerfacto with CUDA; resumes from
 PROJECT/model/checkpoint.pt when there is one (with the config it was started
 with; --minutes, --max-steps and --device may change), unless --fresh. Ctrl-C asks the trainer to
-stop after the current step and save; a second Ctrl-C aborts at once (the last periodic checkpoint
-stays valid: every write is atomic).
+stop after the current step and save, skipping the closing evaluation, --final-eval and the
+viewport proxy, and exits 130; a Ctrl-C during --final-eval or the proxy stops them (the model is
+saved already). A second Ctrl-C aborts at once, and a run that has not stopped within
+io.interrupt.STOP_S of the first is ended there (the last checkpoint stays valid: every write is
+atomic).
 render: depth is written as a 16-bit PNG holding the distance along the ray in capture units x 1000
 (millimetres for metric captures), or as raw float32 when the output ends in .npy.
 """
@@ -130,7 +133,8 @@ def torch_threads() -> int:
 
 def _run_with_sigint(trainer, bar):
     """trainer.run with Ctrl-C turned into a cancel (stop after this step, save); a second
-    Ctrl-C raises KeyboardInterrupt. Signal handlers only exist on the main thread."""
+    Ctrl-C raises KeyboardInterrupt. Under the CLI, io.interrupt's deadline ends a run that has
+    not stopped STOP_S after the first. Signal handlers only exist on the main thread."""
     import signal
     import threading
 
@@ -249,12 +253,25 @@ def _train(args, project: Path, model_dir: Path, cfg, trainer) -> int:
                   "with another --seed, or report the project.", file=sys.stderr)
             record["error"] = str(exc)
             return 1
-        record.update(_report(trainer, summary, model_dir, args.final_eval))
-        from cloudstudio.nerf.proxy import try_save_trainer_proxy
-        why = try_save_trainer_proxy(project, trainer)
-        if why is not None:
-            print(f"(The viewport proxy was not saved: {why})", file=sys.stderr)
-    return 130 if summary.reason is StopReason.CANCELLED else 0
+        cancelled = summary.reason is StopReason.CANCELLED
+        try:
+            record.update(_report(trainer, summary, model_dir, args.final_eval and not cancelled))
+            if not cancelled:  # baking the proxy takes seconds: Ctrl-C means stop now
+                from cloudstudio.nerf.proxy import try_save_trainer_proxy
+                why = try_save_trainer_proxy(project, trainer)
+                if why is not None:
+                    print(f"(The viewport proxy was not saved: {why})", file=sys.stderr)
+        except KeyboardInterrupt:  # during --final-eval or the proxy: the model is saved already
+            from cloudstudio.nerf.training import run_record
+            record.update(run_record(trainer, summary), interrupted="final evaluation or proxy")
+            print(f"\nStopped by Ctrl-C before the final evaluation and the viewport proxy were done; "
+                  f"the model of step {summary.steps} is saved in {model_dir}.", file=sys.stderr)
+            return 130
+        if cancelled:
+            print("Stopped by Ctrl-C: the model is saved"
+                  + (" (the final evaluation was skipped)" if args.final_eval else "")
+                  + f"; `cloudstudio train {project}` resumes it.", file=sys.stderr)
+    return 130 if cancelled else 0
 
 
 # --------------------------------------------------------------------------------- render

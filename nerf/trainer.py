@@ -453,7 +453,7 @@ class Trainer:
 
     def run(self, on_progress: Callable[[Progress], None] | None = None) -> TrainSummary:
         """Train until max steps, the time budget, a plateau or cancel; evaluate (when evaluation
-        is on) and checkpoint at the end."""
+        is on and it was not a cancel) and checkpoint at the end."""
         if self.model_dir is not None and not ckpt.has_checkpoint(self.model_dir):
             self.save()  # there is always a last good checkpoint to roll back to
         reason = self._stop_reason()
@@ -470,7 +470,10 @@ class Trainer:
             if on_progress is not None:
                 on_progress(self.progress(result))
             reason = reason or self._stop_reason()
-        if self.cfg.model.steps_per_eval_batch > 0 and (not self.history or self.history[-1][0] != self.step_count):
+        # a cancel means "stop now": the closing evaluation waits for the next run (Ctrl-C must
+        # end `train` within 3 s, issue 21), the checkpoint does not
+        if reason is not StopReason.CANCELLED and self.cfg.model.steps_per_eval_batch > 0 and (
+                not self.history or self.history[-1][0] != self.step_count):
             self._eval_and_check_plateau()
         self.save()
         return TrainSummary(reason, self.step_count, self.train_seconds, self.last_eval_psnr,
