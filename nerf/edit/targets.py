@@ -11,8 +11,9 @@ For every training view k in whose image the object's box projects:
    round its edges) and off every plane; grown by ``grow_px`` so contact shadows go with it;
 2. edited depth (the surface behind): the room's fused surface without the object
    (``DeleteRegion.surface``, the label field's other samples) z-buffered into the view where it
-   lands in the mask ("other views saw it"), else the nearest hit of the pixel's ray with the
-   support and stuff planes (floor, walls, a table top within its extent) extended under the hole;
+   lands in the mask ("other views saw it"; where that surface lies on a plane, the ray's exact
+   hit with the plane), else the nearest hit of the pixel's ray with the support and stuff planes
+   (floor, walls, a table top within its extent) extended under the hole;
 3. edited colour: each masked pixel's edited surface point is projected into every other
    training view; where that view sees the point (its z-buffer of all labelled samples, object
    included, agrees within a depth tolerance) and not through its own mask, its training pixel is
@@ -227,14 +228,18 @@ def edited_depth(region: DeleteRegion, intr: Intrinsics, c2w: np.ndarray, mask: 
     t_surf = (zb * ray_lengths(intr))[rows, cols]
     dirs = ray_directions(intr, c2w)[rows, cols]
     t_plane = plane_depth(c2w[:3, 3], dirs, region.planes, 2 * region.voxel)
-    # a surface sample far beyond the plane behind it is one seen through a gap: the plane wins
-    use_surf = np.isfinite(t_surf) & ~(t_surf > t_plane * 1.05 + region.voxel)
+    # a surface sample beyond the plane was seen through a gap; one on it (within the splat's
+    # error) is the plane: the ray's exact hit with it is kept. Only a surface clearly in front
+    # of every plane (another object behind the deleted one) keeps its own depth.
+    tol = 2 * region.voxel + 0.03 * np.where(np.isfinite(t_plane), t_plane, 0)
+    seen = np.isfinite(t_surf)
+    use_surf = seen & ~(t_surf > t_plane - tol)
     t = np.where(use_surf, t_surf, t_plane)
     depth = np.zeros(mask.shape, np.float32)
     source = np.zeros(mask.shape, np.uint8)
     ok = np.isfinite(t)
     depth[rows[ok], cols[ok]] = t[ok]
-    source[rows[ok], cols[ok]] = np.where(use_surf[ok], DEPTH_SURFACE, DEPTH_PLANE)
+    source[rows[ok], cols[ok]] = np.where(seen[ok], DEPTH_SURFACE, DEPTH_PLANE)
     return depth, source
 
 
