@@ -114,6 +114,9 @@ def add_parser(bench_subparsers) -> None:
                    help="nerfacto (default) or depth-nerfacto (sparse-point depth supervision)")
     p.add_argument("--depth-loss-mult", type=float, default=None,
                    help="depth-nerfacto's depth loss weight (default nerf.config.DEPTH_NERFACTO_LOSS_MULT)")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="change one model setting of the preset (repeatable), e.g. --set fit.bounds=aabb "
+                        "--set near_plane=0.02 (nerf.config.apply_overrides; the JSON's preset_config shows the result)")
     p.add_argument("--keep-model", action="store_true",
                    help="save the trained model into WORK/scene/model (a project `bench export --project` takes)")
     p.add_argument("--no-render-times", action="store_true", help="skip the render-time measurement")
@@ -270,12 +273,14 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
                schedule: bool = True, report_at: list[float] | None = None,
                at_minutes: list[dict] | None = None,
                max_views: int | None = None, pixels: str | None = None, plan=None,
-               method: str = "nerfacto", depth_loss_mult: float | None = None
+               method: str = "nerfacto", depth_loss_mult: float | None = None,
+               overrides: list[str] | None = None
                ) -> tuple[object, object, list[list[float]], float]:
     """Warm up, then train; -> (trainer, summary, [[step, s, psnr, cpu s], ...], warm-up seconds).
     Each mark of ``report_at`` (minutes) appends a full held-out evaluation to ``at_minutes``.
     ``pixels``: "uniform" or "error" overrides the preset's pixel sampling (None: the preset's).
-    ``plan``: a ComputePlan, "auto" (this machine's calibrated one) or None (the config's)."""
+    ``plan``: a ComputePlan, "auto" (this machine's calibrated one) or None (the config's).
+    ``overrides``: "path=value" model settings applied after the preset (``--set``)."""
     from cloudstudio.nerf.evaluate import evaluate_views
     from cloudstudio.nerf.trainer import TrainConfig, Trainer
 
@@ -283,6 +288,9 @@ def train_ours(preset: str, train, held, minutes: float | None, max_steps: int |
                                  image_scale=image_scale)
     if depth_loss_mult is not None:
         cfg.model.losses.depth_loss_mult = depth_loss_mult
+    if overrides:
+        from cloudstudio.nerf.config import apply_overrides
+        apply_overrides(cfg.model, overrides)
     cfg.max_steps = max_steps if max_steps is not None else 10**9  # the time budget decides
     cfg.model.steps_per_eval_batch = 0  # the curve is evaluated here
     if pixels is not None:
@@ -392,7 +400,8 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
                                                 at_minutes=at_minutes, max_views=max_views,
                                                 pixels=getattr(args, "pixels", None), plan=plan,
                                                 method=getattr(args, "method", "nerfacto"),
-                                                depth_loss_mult=getattr(args, "depth_loss_mult", None))
+                                                depth_loss_mult=getattr(args, "depth_loss_mult", None),
+                                                overrides=getattr(args, "overrides", None))
     gt_depth = _gt_depths(work, args.scene, test_idx)
     scores = evaluate_views(trainer.model, held, trainer.model.cfg.eval_num_rays_per_chunk, max_views=max_views,
                             keep_depth=gt_depth is not None)
@@ -415,6 +424,12 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
               "machine": machine, "compute": compute, "compute_plan": trainer.plan.to_dict()}
     result["source"] = source_record(args.scene)
     result["method"] = trainer.cfg.method
+    result["overrides"] = list(getattr(args, "overrides", None) or [])
+    result["scene_fit"] = trainer.fit.to_dict() if getattr(trainer, "fit", None) is not None else None
+    from cloudstudio.nerf.evaluate import training_view_alignment
+    # does the field reproduce its own photos, in place? (a shifted render means wrong cameras)
+    result["train_view_alignment"] = training_view_alignment(trainer.model, train, views=3,
+                                                             chunk=trainer.model.cfg.eval_num_rays_per_chunk)
     result["depth_loss_mult"] = trainer.cfg.model.losses.depth_loss_mult
     if gt_depth is not None:
         result.update(_depth_metrics(scores, held, gt_depth))

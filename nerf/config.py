@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 from dataclasses import dataclass
 from dataclasses import field as _field
@@ -356,3 +357,64 @@ def preset(name: str) -> NerfactoConfig:
         return _PRESETS[name]()
     except KeyError:
         raise InputError(f"unknown preset {name!r}", f"use one of {', '.join(PRESET_NAMES)}") from None
+
+
+def apply_overrides(cfg, assignments: list[str] | tuple[str, ...]):
+    """Set dotted config values in place from ``"path=value"`` strings, e.g.
+    ``["fit.bounds=aabb", "near_plane=0.02", "sampler.num_proposal_samples_per_ray=128,64"]``;
+    -> ``cfg``. Values are parsed by the field's type (bool: true/false/on/off/1/0; tuples:
+    comma-separated; Literal choices checked). An unknown path or a bad value raises InputError
+    naming it (what ``--set`` on the CLI and the benches take, for before/after experiments)."""
+    for text in assignments:
+        path, sep, raw = str(text).partition("=")
+        if not sep or not path.strip():
+            raise InputError(f"--set {text!r} is not PATH=VALUE", "write it like fit.bounds=aabb")
+        obj, names = cfg, path.strip().split(".")
+        for i, name in enumerate(names):
+            if not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)}:
+                valid = sorted(f.name for f in dataclasses.fields(obj)) if dataclasses.is_dataclass(obj) else []
+                raise InputError(f"--set {text!r}: no setting {'.'.join(names[:i + 1])!r}",
+                                 f"valid names here: {', '.join(valid)}" if valid else "check the path")
+            if i < len(names) - 1:
+                obj = getattr(obj, name)
+        tp = typing.get_type_hints(type(obj))[names[-1]]
+        setattr(obj, names[-1], _parse_value(tp, raw.strip(), text))
+    return cfg
+
+
+def _parse_value(tp, raw: str, text: str):
+    origin = typing.get_origin(tp)
+    bad = InputError(f"--set {text!r}: {raw!r} is not a valid {getattr(tp, '__name__', str(tp))}",
+                     "check the value's type")
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if raw not in choices:
+            raise InputError(f"--set {text!r}: {raw!r} is not one of {', '.join(map(str, choices))}",
+                             "use one of those")
+        return raw
+    if origin is tuple:
+        item = typing.get_args(tp)[0]
+        return tuple(_parse_value(item, r.strip(), text) for r in raw.split(",") if r.strip())
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if origin in (typing.Union, types.UnionType) and args:
+        if raw.lower() == "none" and len(args) < len(typing.get_args(tp)):
+            return None
+        return _parse_value(args[0], raw, text)
+    if dataclasses.is_dataclass(tp):
+        raise InputError(f"--set {text!r}: that is a group of settings", "set one of its fields")
+    try:
+        if tp is bool:
+            low = raw.lower()
+            if low not in ("true", "false", "on", "off", "1", "0", "yes", "no"):
+                raise ValueError
+            return low in ("true", "on", "1", "yes")
+        if tp is int:
+            return int(raw)
+        if tp is float:
+            v = float(raw)
+            if v != v:
+                raise ValueError
+            return v
+        return tp(raw)
+    except (TypeError, ValueError):
+        raise bad from None

@@ -136,3 +136,73 @@ def depth_errors(pred_z: list[np.ndarray], gt_z: list[np.ndarray]) -> dict:
     return {"depth_abs_rel_median": float(np.median(r)),
             "depth_abs_rel_mean": float(finite.mean()) if len(finite) else None,
             "depth_within_5pct": float(np.mean(r <= 0.05)), "depth_pixels": int(len(r))}
+
+
+def image_shift(pred, target, max_shift: int | None = None) -> tuple[float, float, float]:
+    """Best-matching translation of ``pred`` against ``target`` (two (H, W, 3) images in [0, 1]):
+    -> (dx, dy, residual), pixels: ``pred`` looks like ``target`` moved by (dx, dy) (positive dx:
+    the render sits to the right of the photo, positive dy: below it). The centre of ``pred``
+    (a margin of ``max_shift`` px cut off; default 2 % of the longer side, at least 4) is matched
+    against ``target`` by OpenCV's matchTemplate (sum of squared grey differences at every integer
+    shift within the margin), then refined to sub-pixel by a parabola through the minimum and its
+    neighbours on each axis; ``residual`` is the RMS grey difference at the best integer shift.
+    (Phase correlation, cv2.phaseCorrelate, was tried first: on a blurred render it misses shifts
+    of 2-3 px by several pixels, so it cannot tell a blurry aligned field from a shifted one.)
+    A field fitted with the right cameras renders its training views at |shift| well under 1 px.
+    """
+    import cv2
+
+    def grey(x) -> np.ndarray:
+        a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+        return np.ascontiguousarray(a[..., :3].astype(np.float32).mean(axis=2))
+
+    p, t = grey(pred), grey(target)
+    if p.shape != t.shape or p.ndim != 2:
+        raise ValueError(f"expected two images of one shape, got {p.shape} and {t.shape}")
+    h, w = p.shape
+    r = int(max_shift) if max_shift is not None else max(4, round(0.02 * max(h, w)))
+    if r < 1 or 2 * r + 8 > min(h, w):
+        raise ValueError(f"max_shift {r} does not fit images of {w}x{h}")
+    cost = cv2.matchTemplate(t, p[r:h - r, r:w - r], cv2.TM_SQDIFF)  # (2r+1, 2r+1): cost[y, x]
+    iy, ix = np.unravel_index(int(np.argmin(cost)), cost.shape)
+
+    def refine(c: np.ndarray, i: int) -> float:
+        if i <= 0 or i >= len(c) - 1:
+            return 0.0
+        den = c[i - 1] - 2 * c[i] + c[i + 1]
+        return float(0.5 * (c[i - 1] - c[i + 1]) / den) if den > 0 else 0.0
+
+    # template at offset (ix, iy) in target matched pred's (r, r): pred = target moved by r - offset
+    dx = r - (ix + refine(cost[iy, :], ix))
+    dy = r - (iy + refine(cost[:, ix], iy))
+    residual = float(np.sqrt(max(float(cost[iy, ix]), 0.0) / ((h - 2 * r) * (w - 2 * r))))
+    return float(dx), float(dy), residual
+
+
+def training_view_alignment(model, data, views: int = 3, chunk: int | None = None) -> dict:
+    """Render the first ``views`` images of ``data`` (usually the TRAINING set: a field that fits
+    must reproduce its own photos) and measure PSNR and the best shift against the photo
+    (``image_shift``): {"psnr": [...], "shift_px": [[dx, dy], ...], "max_shift_px": max |shift|,
+    "residual": [...]}."""
+    from cloudstudio.nerf.model import render_in_chunks
+
+    device = next(model.parameters()).device
+    out = {"psnr": [], "shift_px": [], "residual": []}
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for k in range(min(views, len(data))):
+                b = data.image_rays(k).to(device)
+                r = render_in_chunks(model, model.make_rays(b.origins, b.directions, None), chunk)
+                intr = data.intrinsics[k]
+                img = r.rgb.reshape(intr.height, intr.width, 3).clamp(0, 1).cpu().numpy()
+                gt = data.image(k)
+                dx, dy, res = image_shift(img, gt)
+                out["psnr"].append(round(psnr(img, gt), 3))
+                out["shift_px"].append([round(dx, 3), round(dy, 3)])
+                out["residual"].append(round(res, 4))
+    finally:
+        model.train(was_training)
+    out["max_shift_px"] = round(max((math.hypot(*s) for s in out["shift_px"]), default=0.0), 3)
+    return out
