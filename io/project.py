@@ -37,8 +37,6 @@ from cloudstudio.io.errors import InputError, ProjectError
 SCHEMA_VERSION = 1
 PROJECT_FILE = "project.json"
 SUBDIRS = ("frames", "sfm", "model", "labels", "exports", "logs")
-_REQUIRED = {"schema_version": int, "app_version": str, "created": str, "source": dict,
-             "settings": dict, "stages": dict, "edits": list}
 
 
 def _now() -> str:
@@ -107,11 +105,8 @@ class Project:
         if not path.is_file():
             raise ProjectError(f"'{root}' is not a cloudstudio project (no {PROJECT_FILE}).",
                                "Open the folder that `cloudstudio ingest` created, or ingest a video first.")
-        try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ProjectError(f"The project file '{path}' is damaged ({exc}).",
-                               "Restore it from a backup, or ingest the capture again.") from exc
+        from cloudstudio.io.file_schemas import PROJECT_FIX, read_json
+        doc = read_json(path, "project file", PROJECT_FIX)
         validate_document(doc, path)
         for sub in SUBDIRS:
             (root / sub).mkdir(exist_ok=True)
@@ -181,22 +176,10 @@ class Project:
 
 
 def validate_document(doc: Any, path: Path | str = PROJECT_FILE) -> None:
-    """Raise ProjectError unless `doc` is a complete project document this version can read."""
-    if not isinstance(doc, dict):
-        raise ProjectError(f"The project file '{path}' is damaged (not a JSON object).",
-                           "Restore it from a backup, or ingest the capture again.")
-    version = doc.get("schema_version")
-    if isinstance(version, int) and version > SCHEMA_VERSION:
-        raise ProjectError(
-            f"The project '{path}' was made by a newer cloudstudio (schema {version}; this is "
-            f"{__version__}, schema {SCHEMA_VERSION}).", "Update cloudstudio to open it.")
-    for key, kind in _REQUIRED.items():
-        if not isinstance(doc.get(key), kind) or isinstance(doc.get(key), bool):
-            raise ProjectError(f"The project file '{path}' is damaged: '{key}' is missing or not a "
-                               f"{kind.__name__}.", "Restore it from a backup, or ingest the capture again.")
-    if version < 1:
-        raise ProjectError(f"The project file '{path}' has an invalid schema_version {version}.",
-                           "Restore it from a backup, or ingest the capture again.")
+    """Raise ProjectError unless `doc` is a complete project document this version can read
+    (the declared schema io.file_schemas.ProjectDocument; a newer schema_version is refused)."""
+    from cloudstudio.io.file_schemas import check_project_document
+    check_project_document(doc, path, SCHEMA_VERSION, __version__)
 
 
 def check_writable_parent(target: Path) -> None:

@@ -19,7 +19,6 @@ older checkpoints).
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 from typing import Any
 
@@ -86,19 +85,23 @@ def load_state_file(path: Path | str, map_location: str = "cpu") -> dict[str, An
     weights_only=True (no class is ever unpickled)."""
     import torch
 
+    from cloudstudio.io.file_schemas import check_checkpoint_state
+
     path = Path(path)
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several unrelated types for a damaged file
-        raise ProjectError(f"The model checkpoint '{path}' is damaged ({exc}).",
+        raise ProjectError(f"The model checkpoint '{path}' is damaged ({str(exc)[:300]}).",
                            "Delete the project's model folder and train again.") from exc
-    if not isinstance(state, dict) or state.get("format", 0) > FORMAT:
-        raise ProjectError(f"'{path}' was written by a newer cloudstudio.", "Update cloudstudio.")
+    check_checkpoint_state(state, path, FORMAT)  # keys and types (io.file_schemas.CheckpointMeta)
     return state
 
 
 def read_summary(model_dir: Path | str) -> dict[str, Any] | None:
+    """checkpoint.json, checked (io.file_schemas.CheckpointSummary); None when there is none."""
+    from cloudstudio.io.file_schemas import MODEL_FIX, parse_summary, read_json
+
     path = Path(model_dir) / SUMMARY_NAME
     if not path.is_file():
         return None
-    return json.loads(path.read_text(encoding="utf-8"))
+    return parse_summary(read_json(path, "checkpoint summary", MODEL_FIX), path)

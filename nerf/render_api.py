@@ -92,14 +92,25 @@ class TrainedModel:
     def from_state(cls, state: dict, dev: torch.device, where: str) -> TrainedModel:
         """From a state dict holding config_json, num_images, to_model, step, model (and
         scene_fit); ``where`` names its file in error messages."""
+        from cloudstudio.io.errors import ProjectError
+        from cloudstudio.io.file_schemas import MODEL_FIX, check_checkpoint_state
         from cloudstudio.nerf.trainer import TrainConfig
+        check_checkpoint_state(state, where, ckpt.FORMAT)  # also for states not read from a file
         cfg = TrainConfig.from_json(state["config_json"], where)
         from cloudstudio.nerf.scenefit import SceneFit, nerfacto_fit, resolved_config
-        fit = SceneFit.from_dict(state["scene_fit"]) if "scene_fit" in state else nerfacto_fit(cfg.model)
-        aabb = None if fit.aabb is None else torch.tensor(fit.aabb, dtype=torch.float32).reshape(2, 3)
-        model = NerfactoModel(resolved_config(cfg.model, fit), num_images=int(state["num_images"]), aabb=aabb)
-        model.load_state_dict(state["model"])
-        return cls(model.to(dev).eval(), np.asarray(state["to_model"], np.float64), int(state["step"]))
+        try:  # a checkpoint whose tensors do not fit the model its own config describes
+            fit = SceneFit.from_dict(state["scene_fit"]) if state.get("scene_fit") is not None else nerfacto_fit(cfg.model)
+            aabb = None if fit.aabb is None else torch.tensor(fit.aabb, dtype=torch.float32).reshape(2, 3)
+            model = NerfactoModel(resolved_config(cfg.model, fit), num_images=int(state["num_images"]), aabb=aabb)
+            model.load_state_dict(state["model"])
+        except (KeyError, RuntimeError, ValueError, TypeError, IndexError) as exc:
+            raise ProjectError(f"The model checkpoint '{where}' does not fit the model it describes "
+                               f"({str(exc)[:300]}).", MODEL_FIX) from None
+        to_model = np.asarray(state["to_model"], np.float64)
+        if abs(np.linalg.det(to_model[:3, :3])) < 1e-12:
+            raise ProjectError(f"The model checkpoint '{where}' is damaged: its capture -> model "
+                               "transform is singular.", MODEL_FIX)
+        return cls(model.to(dev).eval(), to_model, int(state["step"]))
 
     @classmethod
     def from_trainer(cls, trainer) -> TrainedModel:

@@ -105,11 +105,26 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str, source: str = "train config") -> TrainConfig:
-        return config_from_dict(cls, json.loads(text), source)
+        """Parse and check a saved config (config.json, a checkpoint's config_json); anything
+        wrong with it is an InputError naming ``source``."""
+        from cloudstudio.io.errors import InputError
+        try:
+            data = json.loads(text)
+        except (ValueError, RecursionError) as exc:
+            raise InputError(f"{source}: the training config is not valid JSON ({str(exc)[:200]}).",
+                             CONFIG_FIX) from None
+        try:
+            return config_from_dict(cls, data, source)
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:  # a value no key check sees
+            raise InputError(f"{source}: the training config holds a value it cannot use ({exc}).",
+                             CONFIG_FIX) from None
 
     @property
     def total_steps(self) -> int:
         return self.model.max_num_iterations if self.max_steps is None else self.max_steps
+
+
+CONFIG_FIX = "Train again from the start with `cloudstudio train PROJECT --fresh`."
 
 
 class CallbackPoint(Enum):
@@ -322,7 +337,12 @@ class Trainer:
             raise ProjectError(f"The model in '{self.model_dir}' was fitted to the scene differently "
                                f"({state['scene_fit']}) than it is now ({self.fit.to_dict()}).",
                                "Train again from the start with --fresh.")
-        self.load_state_dict(state)
+        try:
+            self.load_state_dict(state)
+        except (KeyError, RuntimeError, ValueError, TypeError, IndexError) as exc:
+            from cloudstudio.io.errors import ProjectError
+            raise ProjectError(f"The model checkpoint '{self.model_dir / ckpt.CHECKPOINT_NAME}' does not "
+                               f"fit the model it describes ({str(exc)[:300]}).", CONFIG_FIX) from None
         return True
 
     def _rollback(self) -> None:

@@ -40,6 +40,8 @@ def saved_config(model_dir: Path):
     path = model_dir / ckpt.CONFIG_NAME
     if not (ckpt.has_checkpoint(model_dir) and path.is_file()):
         return None
+    from cloudstudio.io.file_schemas import MODEL_FIX, read_json
+    read_json(path, "training config", MODEL_FIX)  # readable, UTF-8, JSON: else a ProjectError
     return TrainConfig.from_json(path.read_text(encoding="utf-8"), str(path))
 
 

@@ -228,16 +228,29 @@ class PanopticScene:
 
     @classmethod
     def load(cls, project: Path | str) -> "PanopticScene":
-        from cloudstudio.io.errors import InputError
+        """PROJECT/labels, checked against their declared schema (io.file_schemas: LabelsFile,
+        check_label_arrays); a missing, damaged or newer file is a ProjectError naming it."""
+        import zipfile
+
+        from cloudstudio.io.errors import ProjectError
+        from cloudstudio.io.file_schemas import (LABELS_FIX, check_label_arrays, damaged,
+                                                 parse_labels, read_json)
 
         d = Path(project) / "labels"
-        try:
-            meta = json.loads((d / "segments.json").read_text())
-            with np.load(d / "field.npz", allow_pickle=False) as z:
-                points, segment = z["points"].astype(np.float64), z["segment"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise InputError(f"The labels in '{d}' cannot be read ({exc}).",
-                             "Run `cloudstudio segment PROJECT` again to recompute them.") from exc
-        segs = [Segment(int(s["id"]), int(s["class"]), str(s["name"]), tuple(int(c) for c in s["colour"]),
-                        bool(s["visible"])) for s in meta["segments"]]
-        return cls(LabelField(points, segment, float(meta["voxel"])), segs, meta.get("up"))
+        if not (d / "segments.json").is_file():
+            raise ProjectError(f"'{project}' has no labels ({d / 'segments.json'} is missing).",
+                               "Run `cloudstudio segment PROJECT` first.")
+        meta = parse_labels(read_json(d / "segments.json", "labels file", LABELS_FIX), d / "segments.json")
+        try:  # no pickle: an object array is refused by np.load itself
+            with open(d / "field.npz", "rb") as f:  # ours to close, whatever np.load makes of it
+                z = np.load(f, allow_pickle=False)
+                if not isinstance(z, np.lib.npyio.NpzFile):
+                    raise ValueError("not an .npz archive")
+                with z:
+                    points, segment = np.asarray(z["points"]), np.asarray(z["segment"])
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, RuntimeError) as exc:
+            raise damaged(d / "field.npz", "label field", str(exc)[:200] or type(exc).__name__,
+                          LABELS_FIX) from None
+        check_label_arrays(points, segment, d / "field.npz")
+        segs = [Segment(s.id, s.cls, s.name, tuple(s.colour), s.visible) for s in meta.segments]
+        return cls(LabelField(points.astype(np.float64), segment, meta.voxel), segs, meta.up)

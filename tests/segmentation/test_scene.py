@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cloudstudio.io.cameras import Intrinsics
-from cloudstudio.io.errors import InputError
+from cloudstudio.io.errors import InputError, ProjectError
 from cloudstudio.segmentation.label_field import LabelField
 from cloudstudio.segmentation.scene import PanopticScene, Segment
 
@@ -92,7 +92,7 @@ def test_save_load_round_trip(tmp_path) -> None:
     for a, b in zip(back.panoptic_mask(d, intr, c2w), sc.panoptic_mask(d, intr, c2w)):
         assert np.array_equal(a, b)
     (tmp_path / "labels" / "field.npz").write_bytes(b"broken")
-    with pytest.raises(InputError):
+    with pytest.raises(ProjectError, match="field.npz"):  # a damaged project file
         PanopticScene.load(tmp_path)
 
 
