@@ -52,3 +52,32 @@ def gt_labels(scene_dir: Path | str, voxel: float = 0.03, seed: int = 0):
         segs.append(Segment(sid, 1 if n == "floor" else 3 if n == "ceiling" else 2, n, colour_for(sid)))
     field = LabelField(np.concatenate(points), np.concatenate(ids), voxel)
     return PanopticScene(field, segs)
+
+
+def trained_room(base: Path, scene: str = "room-living-1", views: int = 14, size: tuple[int, int] = (64, 48),
+                 steps: int = 100, rays: int = 128) -> tuple[Path, Path]:
+    """(scene folder, project) of a small synthetic room with a tiny field and exact labels. The
+    field is depth-nerfacto with the generator's DENSE depth as its depth targets (every pixel,
+    not the sparse points), so its geometry (the objects' density) is in place after a few
+    dozen steps, which a test can afford; the labels are ``gt_labels``."""
+    import numpy as np
+    import torch
+    from cloudstudio.io.geometry import z_to_distance
+    from cloudstudio.io.importer import import_dataset
+    from cloudstudio.io.synthetic import write_scene
+    from cloudstudio.nerf.training import build_trainer
+
+    from helpers.training import tiny_config
+
+    files = write_scene(Path(base) / "scene", scene, n_views=views, width=size[0], height=size[1])
+    proj = import_dataset(files.transforms, Path(base) / "proj", triangulate=False)
+    cfg = tiny_config(max_steps=steps, method="depth-nerfacto")
+    cfg.model.train_num_rays_per_batch = rays
+    trainer = build_trainer(proj, cfg, plan=None)
+    data = trainer.train_data
+    dense = [z_to_distance(np.load(files.root / "depth" / f"{i:05d}.npy"), data.intrinsics[k]).reshape(-1)
+             for k, i in enumerate(data.indices)]
+    data.depth = torch.from_numpy(np.concatenate(dense) * data.scale).float()
+    trainer.run()
+    gt_labels(files.root).save(proj)
+    return files.root, proj
