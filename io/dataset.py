@@ -11,7 +11,12 @@ Formats (all converted to the internal convention on load):
   level or per frame (fl_x / fl_y or camera_angle_x / camera_angle_y, cx, cy, w, h, k1 k2 k3 p1
   p2); a folder or file ``transforms_{train,val,test}.json`` stands for the trio (val is used as
   the test split only when there is no test file: in the instant-ngp exports they are the same
-  frames). Suffix-less file paths ("./train/0002") resolve by trying .png then .jpg.
+  frames). Suffix-less file paths ("./train/0002") resolve by trying .png then .jpg. Every image
+  is opened: when ``w`` / ``h`` disagree with its real size and the real size is the given one
+  scaled uniformly (a downsampled copy, e.g. nerfstudio's images_2/; each side rounded to whole
+  pixels), the intrinsics are rescaled to the real size (fx, cx by W / w; fy, cy by H / h;
+  distortion is on normalised coordinates and stays); any other disagreement is an InputError
+  naming the frame and both sizes (`_fit_to_image`).
 - COLMAP models (``cameras/images/points3D`` .bin or .txt) through the bounds-checked readers of
   :mod:`cloudstudio.io.validate` (not pycolmap: a damaged file must not exhaust memory); poses
   are world-to-camera there.
@@ -311,7 +316,7 @@ def _frame_intrinsics(spec: dict, image: Path, source: Path, frame: int) -> Intr
         raise InputError(f"{where} uses the camera model {model!r} (fisheye or k4), which "
                          "cloudstudio cannot represent.", "Undistort the images to OPENCV first.")
     size = _image_size(image, source, frame)  # always read: the file must be a sane image
-    w, h = spec.get("w", size[0]), spec.get("h", size[1])
+    w, h = spec.get("w", size[0]), spec.get("h", size[1])  # what the file says; fitted below
     if "fl_x" not in spec and "camera_angle_x" not in spec:
         raise InputError(f"{where} gives no focal length (fl_x or camera_angle_x).",
                          "Add fl_x / fl_y (pixels) to the file.")
@@ -328,10 +333,28 @@ def _frame_intrinsics(spec: dict, image: Path, source: Path, frame: int) -> Intr
                          f"(fx={fx:g}, fy={fy:g}, cx={cx:g}, cy={cy:g}).",
                          "Repair or re-export the file.")
     try:
-        return Intrinsics(w, h, fx, fy, cx, cy, **dist)
+        return _fit_to_image(Intrinsics(w, h, fx, fy, cx, cy, **dist), size, where, image)
     except (TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"{where} has invalid camera intrinsics ({exc}).",
                          "Repair or re-export the file.") from None
+
+
+def _fit_to_image(intr: Intrinsics, size: tuple[int, int], where: str, image: Path) -> Intrinsics:
+    """`intr` (of the size the file states) for the image's real `size` (W, H): unchanged when
+    they agree; rescaled when the image is the stated one scaled by one factor (each side
+    rounded: |W / w - H / h| within one pixel's worth of the shorter side); else InputError."""
+    (w, h), (W, H) = (intr.width, intr.height), size
+    if (w, h) == (W, H):
+        return intr
+    sx, sy = W / w, H / h
+    if abs(sx - sy) > 1.0 / min(w, h) + 1e-9:
+        raise InputError(f"{where}: the file says the image is {w:g}x{h:g} (w, h), but "
+                         f"{image.name} is {W}x{H}, which is not that size scaled.",
+                         "Correct w and h in the file, or use the images it was written for.")
+    log.info("%s: %s is %dx%d, the file says %gx%g: intrinsics rescaled by %.4g x %.4g",
+             where, image.name, W, H, w, h, sx, sy)
+    return Intrinsics(W, H, intr.fx * sx, intr.fy * sy, intr.cx * sx, intr.cy * sy, intr.k1,
+                      intr.k2, intr.p1, intr.p2, intr.k3)
 
 
 def _frame_c2w(matrix: list, source: Path, frame: int, name: str) -> np.ndarray:

@@ -297,6 +297,11 @@ TRANSFORMS_CASES: dict[str, tuple[Case, str]] = {
                              setup=replace_file("images/0.jpg", truncated_jpeg)), "cannot be decoded"),
     "tj-gif-image": (tj(setup=replace_file("images/0.png", other_format("GIF"))), "GIF"),
     "tj-bmp-image": (tj(setup=replace_file("images/0.png", other_format("BMP"))), "BMP"),
+    # --- w / h that disagree with the real image: rescaled only when it is a uniform scaling
+    "tj-wh-other-aspect": (tj(top(w=64, h=32)), "not that size scaled"),
+    "tj-wh-frame-other-aspect": (tj(frame0(w=32, h=96)), "not that size scaled"),
+    "tj-image-other-aspect": (tj(setup=replace_file("images/1.png", png_bytes((48, 32)))),
+                              "not that size scaled"),
     # --- transforms.json fields
     "tj-matrix-string": (tj(frame0(transform_matrix="[[1,0,0,0]]")), "transform_matrix"),
     "tj-matrix-ragged": (tj(frame0(transform_matrix=[[1, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0]])),
@@ -574,6 +579,26 @@ def test_valid_datasets_import(env: Path) -> None:
         out = import_dataset(src, env / "work" / f"p{k}")
         assert len(list((out / "frames").iterdir())) == N
         assert Project.open(out).doc["stages"]["import"]["ok"]
+
+
+def test_transforms_wh_of_a_resized_copy_rescale_the_intrinsics(tmp_path: Path) -> None:
+    # the file describes 64x64 images (f 60, centre 32); the images on disk are 32x32: half
+    doc = transforms_doc()
+    doc.update(w=64, h=64, fl_x=60.0, fl_y=60.0, cx=32.0, cy=32.0, k1=0.1)
+    intr = load_any(make_transforms(tmp_path / "half", doc)).intrinsics[0]
+    assert (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, intr.k1) == \
+        (32, 32, 30.0, 30.0, 16.0, 16.0, 0.1)
+    # 95x63 halved with each side rounded is 48x32: W/w = 0.5053, H/h = 0.5079, within a pixel
+    doc = transforms_doc()
+    doc.update(w=95, h=63, fl_x=90.0, fl_y=90.0, cx=47.5, cy=31.5)
+    root = tmp_path / "rounded"
+    make_transforms(root, doc)
+    for k in range(N):
+        png(root / "images" / f"{k}.png", size=(48, 32))
+    intr = load_any(root / "transforms.json").intrinsics[0]
+    assert (intr.width, intr.height) == (48, 32)
+    assert intr.fx == pytest.approx(90 * 48 / 95) and intr.cx == pytest.approx(47.5 * 48 / 95)
+    assert intr.fy == pytest.approx(90 * 32 / 63) and intr.cy == pytest.approx(31.5 * 32 / 63)
 
 
 def test_colmap_text_model_and_pycolmap_agree(env: Path) -> None:
