@@ -10,6 +10,7 @@ atomic).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
@@ -228,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+OWN_CTRL_C = ("host", "join", "edit")  # commands without io.interrupt's deadline
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `cloudstudio` console script; returns the exit status."""
     import os
@@ -246,8 +250,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     from cloudstudio.io.interrupt import install as stop_on_ctrl_c
+    # Ctrl-C: exit 130 within 3 s, whatever the command is doing; the sessions and the editor
+    # run until the user stops them and take their own time to say goodbye
+    deadline = contextlib.nullcontext() if args.command in OWN_CTRL_C else stop_on_ctrl_c()
     try:
-        with stop_on_ctrl_c():  # Ctrl-C: exit 130 within 3 s, whatever the command is doing
+        with deadline:
             return func(args)
     except UserError as exc:
         print(f"\nError: {exc}", file=sys.stderr)

@@ -1,8 +1,7 @@
 """Ctrl-C for the command line: every command stops within ``STOP_S`` seconds of a SIGINT.
 
-The first Ctrl-C asks the command to stop: by default a ``KeyboardInterrupt`` in the main thread
-(`on_sigint`), or a command's own request (``train`` finishes its step and saves). Either way a
-deadline starts: a command still running ``STOP_S`` seconds later is ended there with status 130,
+The first Ctrl-C asks the command to stop: Python's own ``KeyboardInterrupt`` in the main thread,
+or a command's own handler (``train`` finishes its step and saves). Either way a deadline starts: a command still running ``STOP_S`` seconds later is ended there with status 130,
 as a kill would end it. That is safe because every write is atomic (io/atomic.py: a kill leaves
 the old file or the new one, and the next write of the same target cleans the temporary
 leftovers). A second Ctrl-C ends the command at once the same way.
@@ -16,8 +15,10 @@ native call releases the GIL (torch, numpy's linear algebra and file I/O do). A 
 holds the GIL delays the exit until it returns.
 
 Thread affinity: `install` works on the main thread and does nothing elsewhere (the CLI called
-from a worker thread, as in some tests); asyncio commands (`host`, `join`) put their own wakeup
-fd in place while their loop runs, and handle Ctrl-C themselves.
+from a worker thread, as in some tests). It leaves the SIGINT handler alone (an ignored SIGINT
+stays ignored; asyncio still sees Python's default handler and installs its own). The commands
+that run until the user stops them and clean up themselves (`host`, `join`, `edit`) run without
+it (cli.py).
 """
 
 from __future__ import annotations
@@ -87,24 +88,16 @@ class _Watcher:
                 os.close(fd)
 
 
-def on_sigint(signum, frame) -> None:
-    """The default handler: a KeyboardInterrupt (the watcher keeps the deadline)."""
-    raise KeyboardInterrupt
-
-
 @contextlib.contextmanager
 def install(seconds: float = STOP_S) -> Iterator[None]:
-    """Ctrl-C handling for one command (module doc): `on_sigint` as the SIGINT handler and the
-    watcher's deadline, for the block; main thread only."""
+    """The Ctrl-C deadline (module doc) for the block; main thread only."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     watcher = _Watcher(seconds)
     previous_fd = signal.set_wakeup_fd(watcher.write_fd, warn_on_full_buffer=False)
-    previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
         signal.set_wakeup_fd(previous_fd)
         watcher.stop()
