@@ -537,9 +537,11 @@ def load_colmap_model(sparse_dir: str | Path, images_dir: str | Path, confined: 
         poses.append(c2w)
         names.append(im.name)
     _warn_missing(missing, len(images), sparse_dir)
-    scene = SceneData(paths, intrs, np.stack(poses), model.xyz, model.rgb,
-                      metadata={"format": "colmap", "source": str(sparse_dir),
-                                "image_names": names})
+    metadata = {"format": "colmap", "source": str(sparse_dir), "image_names": names}
+    err = model.mean_reprojection_error()
+    if err is not None:  # the model's own pose quality (what nerf/scenefit.py decides from)
+        metadata["stats"] = {"reprojection_error_px": round(err, 4)}
+    scene = SceneData(paths, intrs, np.stack(poses), model.xyz, model.rgb, metadata=metadata)
     scene.split(8)
     return scene
 

@@ -116,11 +116,26 @@ def import_dataset(src: Path | str, out: Path | str, images: Path | None = None,
                      "points_from": origin}
             if "triangulation" in rec:
                 stats["triangulation"] = rec["triangulation"]
+            err = _pose_error_px(scene, errs, origin)
+            if err is not None:  # how well the cameras fit the points: nerf/scenefit.py decides
+                stats["reprojection_error_px"] = err  # pose refinement from it
             save_scene(project.sfm_dir, res, scene.up, framed.normalization(), stats)
             rec.update(frames=len(names), points=int(len(pts)), points_from=origin,
                        source_names={n: p.name for n, p in zip(names, scene.image_paths)})
         project.close_log()
     return out
+
+
+def _pose_error_px(scene, errs: np.ndarray, origin: str) -> float | None:
+    """Mean reprojection error (px) of the project's points in its cameras: the dataset's own
+    figure (a COLMAP model's points3D errors) or that of the points triangulated from the fixed
+    cameras; None when unknown (points without errors, no points)."""
+    if origin == "dataset":
+        err = (scene.metadata.get("stats") or {}).get("reprojection_error_px")
+        return None if err is None else float(err)
+    if origin == "triangulated" and len(errs) and np.all(np.isfinite(errs)):
+        return round(float(np.mean(errs)), 4)
+    return None
 
 
 def _sparse_points(project, scene, names: list[str], mode: bool | None, config, progress,

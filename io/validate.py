@@ -217,6 +217,15 @@ class ColmapModel:
     images: list[ColmapImage]
     xyz: np.ndarray | None   # (M, 3) float32
     rgb: np.ndarray | None   # (M, 3) uint8
+    errors: np.ndarray | None = None  # (M,) float32: each point's mean reprojection error, px
+
+    def mean_reprojection_error(self) -> float | None:
+        """Mean of the points' reprojection errors (px; COLMAP's own figure), None without
+        points or when the file gives none (negative or non-finite: COLMAP writes -1 then)."""
+        if self.errors is None or not len(self.errors):
+            return None
+        ok = self.errors[np.isfinite(self.errors) & (self.errors >= 0)]
+        return float(ok.mean()) if len(ok) == len(self.errors) else None
 
 
 class _Bin:
@@ -329,19 +338,21 @@ def _read_images_bin(path: Path) -> list[ColmapImage]:
         return images
 
 
-def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     with _open_bin(path) as r:
         n = r.count("3D points", _PT_HEAD.size + 8)
         xyz = np.empty((n, 3), np.float64)  # n is bounded by the file size (>= 51 bytes a point)
         rgb = np.empty((n, 3), np.uint8)
+        err = np.empty(n, np.float32)
         for k in range(n):
-            _pid, x, y, z, cr, cg, cb, _err = r.take(_PT_HEAD, "a 3D point record")
+            _pid, x, y, z, cr, cg, cb, e = r.take(_PT_HEAD, "a 3D point record")
             xyz[k] = (x, y, z)
             rgb[k] = (cr, cg, cb)
+            err[k] = e
             t = r.count(f"track elements of 3D point {_pid}", _TRACK_EL)
             r.skip(t * _TRACK_EL, f"the track of 3D point {_pid}")
         r.done()
-        return xyz, rgb
+        return xyz, rgb, err
 
 
 def _text_lines(path: Path):
@@ -405,8 +416,8 @@ def _read_images_txt(path: Path) -> list[ColmapImage]:
     return images
 
 
-def _read_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    xyz, rgb = [], []
+def _read_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    xyz, rgb, err = [], [], []
     for no, line in _text_lines(path):
         if not line or line.startswith("#"):
             continue
@@ -418,7 +429,9 @@ def _read_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
         if not all(0 <= c <= 255 for c in colour):
             raise _text_error(path, no, f"the colour {colour} is not 0..255")
         rgb.append(colour)
-    return np.array(xyz, np.float64).reshape(-1, 3), np.array(rgb, np.uint8).reshape(-1, 3)
+        err.append(_numbers(tok[7:8], path, no)[0])
+    return (np.array(xyz, np.float64).reshape(-1, 3), np.array(rgb, np.uint8).reshape(-1, 3),
+            np.array(err, np.float32))
 
 
 def read_colmap_model(sparse_dir: Path) -> ColmapModel:
@@ -437,7 +450,7 @@ def read_colmap_model(sparse_dir: Path) -> ColmapModel:
         cameras = readers[0](sparse_dir / f"cameras.{ext}")
         images = readers[1](sparse_dir / f"images.{ext}")
         points = sparse_dir / f"points3D.{ext}"
-        xyz, rgb = readers[2](points) if points.is_file() else (None, None)
+        xyz, rgb, err = readers[2](points) if points.is_file() else (None, None, None)
     except OSError as exc:
         raise InputError(f"{sparse_dir}: the COLMAP model cannot be read ({exc}).",
                          "Check the files' permissions.") from None
@@ -458,8 +471,8 @@ def read_colmap_model(sparse_dir: Path) -> ColmapModel:
         check_points(xyz, f"{sparse_dir}/points3D.{ext}")
         xyz = xyz.astype(np.float32)
         if not len(xyz):
-            xyz = rgb = None
-    return ColmapModel(cameras, images, xyz, rgb)
+            xyz = rgb = err = None
+    return ColmapModel(cameras, images, xyz, rgb, err)
 
 
 # ------------------------------------------------------------------------- .npy

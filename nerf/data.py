@@ -153,6 +153,7 @@ class RayDataset:
         if not indices:
             raise InputError("The scene has no images in this split.", "Add images or change the train/test split.")
         self.indices = list(indices)
+        self.image_scale = float(image_scale)
         self.to_model = np.asarray(to_model, np.float64)
         self.to_capture = np.linalg.inv(self.to_model)
         model_scene = scene.transformed(self.to_model)

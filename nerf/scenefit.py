@@ -37,7 +37,7 @@ from cloudstudio.nerf.config import NerfactoConfig
 
 INSIDE_FRACTION = 0.9
 EXPOSURE_LOG_STD = 0.03
-GOOD_REPROJECTION_PX = 0.5
+GOOD_REPROJECTION_PX = 1.0
 CONTRACTED_EXTENT = 4.0  # the L-inf contraction maps space into [-2, 2]^3
 
 
@@ -232,7 +232,10 @@ def _poses_uncertain(data, reasons: dict[str, str]) -> bool:
     if err is None or not math.isfinite(err):
         reasons["pose_refinement"] = "on: pose accuracy unknown (nerfacto's default)"
         return True
-    on = err >= GOOD_REPROJECTION_PX
-    reasons["pose_refinement"] = (f"{'on' if on else 'off'}: SfM mean reprojection error {err:.3f} px "
-                                  f"(threshold {GOOD_REPROJECTION_PX} px)")
+    scale = float(getattr(data, "image_scale", 1.0))
+    at_train = err * scale  # the error in the pixels the field is trained on
+    on = at_train >= GOOD_REPROJECTION_PX
+    reasons["pose_refinement"] = (f"{'on' if on else 'off'}: SfM mean reprojection error {err:.3f} px"
+                                  + (f" ({at_train:.3f} px at image scale {scale:g})" if scale != 1.0 else "")
+                                  + f" (threshold {GOOD_REPROJECTION_PX} px)")
     return on

@@ -209,6 +209,9 @@ def test_colmap_models_load_and_reproject(name, n):
     # 0.63 / 0.79 px. A half-pixel or axis error would add >= 0.5 px.
     err = mean_reprojection_error(scene, sparse)
     assert err < rec.compute_mean_reprojection_error() + 0.1
+    # the model's own pose quality is kept for nerf/scenefit.py (mean of the points' errors)
+    stated = np.mean([p.error for p in rec.points3D.values()])
+    assert scene.metadata["stats"]["reprojection_error_px"] == pytest.approx(stated, abs=1e-3)
     if name == "beer":  # SIMPLE_RADIAL: the k of each camera is carried as k1
         assert all(i.k1 != 0 and i.k2 == 0 for i in scene.intrinsics)
     assert scene.test_indices == list(range(0, n, 8))

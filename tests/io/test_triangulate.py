@@ -73,6 +73,10 @@ def test_import_without_points_triangulates_them_on_the_surfaces(room, imported)
           f"{100 * np.mean(rel < 0.05):.0f} % within 5 %")
     assert len(scene.points) >= 300
     assert np.median(dist) < 0.02 * size
+    # the triangulation's reprojection error is the imported cameras' pose quality (scenefit)
+    stats = scene.metadata["stats"]
+    assert stats["reprojection_error_px"] == pytest.approx(stats["triangulation"]["reprojection_error_px"], abs=1e-3)
+    assert 0 < stats["reprojection_error_px"] < 1.0
     assert np.median(rel) < 0.02
     assert scene.point_colors.shape == (len(scene.points), 3) and scene.point_colors.max() > 0
     stage = Project.open(out).doc["stages"]["import"]

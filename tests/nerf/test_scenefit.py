@@ -115,6 +115,20 @@ def test_pose_refinement_follows_pose_quality(exact, err, expected) -> None:
     assert resolved_config(_auto_cfg(), fit).camera_opt.mode == ("SO3xR3" if expected else "off")
 
 
+@pytest.mark.parametrize("err, scale, expected", [(1.6, 1.0, True), (1.6, 0.5, False), (0.9, 1.0, False),
+                                               (2.4, 0.5, True)])
+def test_pose_refinement_judges_the_error_in_the_pixels_trained_on(err, scale, expected) -> None:
+    """An SfM error of 1.6 px on the full images is 0.8 px on images trained at half size: the
+    cameras are good enough there, and refinement would only add its own noise (issue 24)."""
+    rng = np.random.default_rng(0)
+    centres, targets, pts = _room(rng)
+    data = _data(centres, targets, pts, err=err)
+    data.image_scale = scale
+    fit = fit_scene(_auto_cfg(), data)
+    assert fit.pose_refinement is expected
+    assert f"{err:.3f} px" in fit.reasons["pose_refinement"]
+
+
 def test_nerfacto_is_fitted_as_nerfacto_and_the_fit_round_trips() -> None:
     rng = np.random.default_rng(0)
     centres, targets, pts = _room(rng)
