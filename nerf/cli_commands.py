@@ -126,6 +126,24 @@ class _ProgressBar:
         self.bar.set_postfix(post, refresh=True)
 
 
+class _WatchedBar:
+    """The progress bar plus the convergence watch (nerf/convergence.py): a run that stops
+    improving while it fits badly is told so once, with the likely cause, on stderr and in the
+    train stage record ("warnings")."""
+
+    def __init__(self, bar: _ProgressBar, trainer, record: dict) -> None:
+        from cloudstudio.nerf.convergence import ConvergenceWatch
+        self.bar, self.inner, self.trainer, self.record = bar.bar, bar, trainer, record
+        self.watch = ConvergenceWatch()
+
+    def __call__(self, p) -> None:
+        self.inner(p)
+        msg = self.watch.check(self.trainer, p)
+        if msg:
+            self.bar.write(f"Warning: {msg}", file=sys.stderr)
+            self.record.setdefault("warnings", []).append({"step": p.step, "message": msg})
+
+
 def torch_threads() -> int:
     import torch
     return torch.get_num_threads()
@@ -247,7 +265,8 @@ def _train(args, project: Path, model_dir: Path, cfg, trainer) -> int:
           f"{len(trainer.train_data)} training views, device {trainer.device}", file=sys.stderr)
     with train_stage(project, trainer, cfg, resumed) as record:
         try:
-            summary = _run_with_sigint(trainer, _ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet))
+            bar = _WatchedBar(_ProgressBar(cfg.total_steps, trainer.step_count, not args.quiet), trainer, record)
+            summary = _run_with_sigint(trainer, bar)
         except TrainingDiverged as exc:
             print(f"\nTraining failed: {exc}. The last good model is still in {model_dir}; try --fresh "
                   "with another --seed, or report the project.", file=sys.stderr)

@@ -20,6 +20,9 @@ Protocol: one JSON object per line (``parse_event`` checks each line the parent 
   coordinates, ``colors`` (N, 3) uint8, ``step``; ``load_proxy`` reads it), every
   ``ProcessSettings.proxy_every_s`` seconds and at the end (so the editor shows the final one when
   it next opens the project, without baking it again)
+  ``{"event": "warning", "step": int, "message": str}`` once, when training is not converging
+  (nerf/convergence.py: held-out PSNR flat while the training views fit badly; the message names
+  the measured likely cause and what to do)
   ``{"event": "done", "record": {reason, steps, train_seconds, eval_psnr, preset}}`` (always last
   on success; the checkpoint is saved before it)
   ``{"event": "error", "user": bool, "what": str, "fix": str, "detail": str}`` (last on failure)
@@ -55,7 +58,7 @@ from cloudstudio.io.child_process import (
     start_command_reader,
 )
 
-EVENTS = ("started", "progress", "snapshot", "proxy", "done", "error")
+EVENTS = ("started", "progress", "snapshot", "proxy", "warning", "done", "error")
 COMMANDS = ("pause", "resume", "cancel")
 SNAPSHOT_NAME = "preview.pt"
 
@@ -94,7 +97,8 @@ def parse_event(line: str) -> dict[str, Any]:
         raise ProtocolError(f"not an event: {line[:80]!r}")
     kind = ev["event"]
     need = {"started": ("step",), "progress": ("step", "total", "samples"), "snapshot": ("path", "step"),
-            "proxy": ("path", "step", "points"), "done": ("record",), "error": ("what",)}[kind]
+            "proxy": ("path", "step", "points"), "warning": ("step", "message"), "done": ("record",),
+            "error": ("what",)}[kind]
     missing = [k for k in need if k not in ev]
     if missing:
         raise ProtocolError(f"{kind} event without {', '.join(missing)}")
@@ -253,8 +257,16 @@ def _train(project: Path, config_file: Path, settings: ProcessSettings, emit: Em
         clock["snapshot"] = time.monotonic()
         proxy.maybe(trainer, final)
 
+    from cloudstudio.nerf.convergence import ConvergenceWatch
+    watch = ConvergenceWatch()
+    warnings: list[dict] = []
+
     def on_progress(p) -> None:
         buffer.append([p.step, _finite(p.loss), _finite(p.psnr), _finite(p.eval_psnr)])
+        msg = watch.check(trainer, p)
+        if msg:
+            warnings.append({"step": p.step, "message": msg})
+            emit("warning", step=p.step, message=msg)
         now = time.monotonic()
         if now - clock["metrics"] >= settings.metrics_every_s:
             flush(p.total_steps)
@@ -264,6 +276,8 @@ def _train(project: Path, config_file: Path, settings: ProcessSettings, emit: Em
     with train_stage(project, trainer, cfg, resumed, "train (editor process)") as record:
         summary = trainer.run(on_progress)
         record.update(run_record(trainer, summary), eval_psnr=_finite(summary.eval_psnr), editor=True)
+        if warnings:
+            record["warnings"] = warnings
     flush(cfg.total_steps)
     snapshot(final=True)
     emit("done", record={k: v for k, v in dict(record).items() if isinstance(v, str | int | float | bool | None)})

@@ -53,6 +53,8 @@ class TrainPanel:
         self.widget.add_child(buttons)
         self.figures = gui.Label("")
         self.widget.add_child(self.figures)
+        self.warning = gui.Label("")  # training is not converging (nerf/convergence.py), until the next start
+        self.widget.add_child(self.warning)
         self.plot = gui.ImageWidget(o3d_image(train_plot([], [], [], PLOT_W, PLOT_H)))
         self.widget.add_child(self.plot)
         self.handle = None
@@ -86,8 +88,9 @@ class TrainPanel:
         settings = TrainSettings(preset=app.state.preset, max_steps=max_steps, minutes=minutes, fresh=fresh,
                                  early_stop=early_stop, process=process)
         self.samples = []
+        self.warning.text = ""
         job = train_job(app.project, settings, app.bridge, self.add_samples,
-                        lambda tm: app.set_snapshot(tm, bake_proxy=False), self.show_proxy)
+                        lambda tm: app.set_snapshot(tm, bake_proxy=False), self.show_proxy, self.show_warning)
         self.handle = app.start_job("stage.train", job, lambda r: self._finished(r, on_finished))
         self._update_buttons()
         return self.handle
@@ -127,6 +130,11 @@ class TrainPanel:
         self.start_button.enabled = not running
 
     # ---------------------------------------------------------------- updates (main thread)
+    def show_warning(self, message: str) -> None:
+        """Training is not converging: the measured likely cause and what to do (the training
+        process's English text after a translated heading)."""
+        self.warning.text = self.app.tr("panel.train.not_converging") + "\n" + message
+
     def add_samples(self, samples) -> None:
         self.samples.extend(samples)
         self._plot_dirty = True

@@ -84,9 +84,11 @@ def _samples(rows: list[list]) -> list[Sample]:
 def train_job(project: Path, settings: TrainSettings, bridge: Bridge,
               on_metrics: Callable[[list[Sample]], None],
               on_snapshot: Callable[[Any], None],
-              on_proxy: Callable[[Any, Any], None] | None = None) -> Callable[[JobContext], dict]:
+              on_proxy: Callable[[Any, Any], None] | None = None,
+              on_warning: Callable[[str], None] | None = None) -> Callable[[JobContext], dict]:
     """A JobRunner job that trains `project` in its own process (nerf.train_process; see the
-    module docstring); its result is the stage record (reason, steps, seconds, held-out PSNR)."""
+    module docstring); its result is the stage record (reason, steps, seconds, held-out PSNR).
+    ``on_warning(message)`` (main thread, through the bridge): training is not converging."""
     project = Path(project)
 
     def job(ctx: JobContext) -> dict:
@@ -124,6 +126,8 @@ def train_job(project: Path, settings: TrainSettings, bridge: Bridge,
                 elif kind == "proxy" and on_proxy is not None:
                     points, colors, _step = load_proxy(ev["path"])
                     bridge.post(lambda p=points, c=colors: on_proxy(p, c))
+                elif kind == "warning" and on_warning is not None:
+                    bridge.post(lambda m=ev["message"]: on_warning(m))
                 elif kind in ("done", "error"):
                     outcome = ev
         finally:
