@@ -106,7 +106,7 @@ def atomic_write_json(path: Path | str, obj: Any) -> None:
 def atomic_dir(target: Path | str, replace: bool = False) -> Iterator[Path]:
     """Build a folder under a temporary sibling name; move it to `target` when the block succeeds.
 
-    Yields the temporary folder to fill. On an exception it is deleted and `target` is untouched.
+    Missing parent folders of `target` are created. Yields the temporary folder to fill. On an exception it is deleted and `target` is untouched.
     If `target` exists it is replaced only when `replace` is true (the old one is moved aside first
     and deleted only after the new one is in place); otherwise FileExistsError is raised before any
     work starts.
@@ -115,6 +115,7 @@ def atomic_dir(target: Path | str, replace: bool = False) -> Iterator[Path]:
     clean_stale(target)
     if target.exists() and not replace:
         raise FileExistsError(str(target))
+    target.parent.mkdir(parents=True, exist_ok=True)  # `ingest video -o new/folder/room` makes new/folder
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-{os.getpid()}-", dir=target.parent))
     try:
         yield tmp

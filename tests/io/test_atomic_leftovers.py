@@ -50,3 +50,19 @@ def test_temporary_names_carry_the_writers_pid(tmp_path: Path) -> None:
         assert tmp.name.startswith(f".out.partial-{os.getpid()}-")
         assert clean_stale(tmp_path / "out") == []  # our own, alive: untouched
         assert tmp.is_dir()
+
+
+def test_missing_parent_folders_are_made_and_nothing_is_left_on_failure(tmp_path: Path) -> None:
+    """`ingest video -o new/folder/room` (and the benches' WORK/room_video) must not fail on a
+    parent that does not exist yet."""
+    target = tmp_path / "new" / "folder" / "room"
+    with atomic_dir(target) as tmp:
+        (tmp / "project.json").write_text("{}")
+    assert (target / "project.json").read_text() == "{}"
+    other = tmp_path / "other" / "room"
+    try:
+        with atomic_dir(other):
+            raise RuntimeError("boom")
+    except RuntimeError:
+        pass
+    assert not other.exists() and list((tmp_path / "other").iterdir()) == []
