@@ -75,7 +75,7 @@ class SyntheticDepthSource:
 
         for i in self.indices:
             bgr = cv2.imread(str(self.root / "images" / f"{i:05d}.png"), cv2.IMREAD_COLOR)
-            depth = np.load(self.root / "depth" / f"{i:05d}.npy").astype(np.float32)
+            depth = np.load(self.root / "depth" / f"{i:05d}.npy", allow_pickle=False).astype(np.float32)
             yield np.ascontiguousarray(bgr[..., ::-1]), depth, self.intrinsics, self.c2w[i]
 
     def ground_truth(self, i: int) -> tuple[np.ndarray, np.ndarray]:
