@@ -6,6 +6,8 @@ another tool, a bad copy, hand edits) or handed over by someone else:
 
 - ``project.json``: :class:`ProjectDocument` (schema_version, app_version, created, source,
   settings, stages, edits), `check_project_document`; a newer schema is refused first;
+- ``sfm/scene.json``: :class:`SceneFile` (frames, intrinsics, c2w 4x4 finite, one of each per
+  frame; up not zero; normalization 4x4); io/scenefile.py checks sfm/points.ply's header;
 - ``labels/segments.json``: :class:`LabelsFile` (format, version, voxel, up, segments: ids unique
   and in 1..MAX_SEGMENT_ID, class 0..255, colour 3 x 0..255, visible) and ``labels/field.npz``'s
   arrays (`check_label_arrays`: points (M, 3) finite, segment (M,) integer ids);
@@ -106,6 +108,53 @@ def check_project_document(doc: Any, path: Path | str, newest: int, app_version:
         ProjectDocument.model_validate(doc)
     except ValidationError as exc:
         raise damaged(path, "project file", _first_problem(exc), PROJECT_FIX) from None
+
+
+# ------------------------------------------------------------------------- sfm/scene.json
+SCENE_FIX = "Run `cloudstudio ingest` (or `import`) again to recompute the cameras."
+Row4 = tuple[Finite, Finite, Finite, Finite]
+Matrix4 = tuple[Row4, Row4, Row4, Row4]
+
+
+class SceneFile(BaseModel):
+    """sfm/scene.json (io/scenefile.py): one name, intrinsics dict and c2w per frame."""
+
+    model_config = ConfigDict(extra="allow")
+    schema_: Annotated[int, Field(strict=True, ge=0, alias="schema")] = 0
+    frames: Annotated[list[Annotated[str, Field(strict=True, min_length=1, max_length=4096)]],
+                      Field(min_length=1, max_length=1_000_000)]
+    intrinsics: list[dict[str, Any]]
+    c2w: list[Matrix4]
+    up: tuple[Finite, Finite, Finite]
+    normalization: Matrix4
+    stats: dict[str, Any] = {}
+
+    @field_validator("up")
+    @classmethod
+    def _up_not_zero(cls, v):
+        if not any(v):
+            raise ValueError("the up vector is zero")
+        return v
+
+    def model_post_init(self, _context: Any) -> None:
+        if not len(self.frames) == len(self.intrinsics) == len(self.c2w):
+            raise ValueError(f"{len(self.frames)} frames, {len(self.intrinsics)} intrinsics and "
+                             f"{len(self.c2w)} c2w: one of each per frame")
+
+
+def parse_scene_file(doc: Any, path: Path | str, newest: int) -> SceneFile:
+    """scene.json's parsed JSON -> SceneFile, or ProjectError (a newer schema says so)."""
+    if isinstance(doc, dict) and isinstance(doc.get("schema"), int) and doc["schema"] > newest:
+        raise ProjectError(f"'{path}' was written by a newer cloudstudio.", "Update cloudstudio.")
+    if not isinstance(doc, dict):
+        raise damaged(path, "camera file", f"not a JSON object (it holds a {type(doc).__name__})",
+                      SCENE_FIX)
+    try:
+        return SceneFile.model_validate(doc)
+    except ValidationError as exc:
+        raise damaged(path, "camera file", _first_problem(exc), SCENE_FIX) from None
+    except ValueError as exc:  # model_post_init
+        raise damaged(path, "camera file", str(exc), SCENE_FIX) from None
 
 
 # ------------------------------------------------------------------------- labels

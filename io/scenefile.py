@@ -9,7 +9,6 @@ inverse. Points are a binary PLY with colours, so any point-cloud tool can open 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -41,24 +40,36 @@ def load_scene(project_root: Path, holdout_every: int = 8):
     if not path.is_file():
         raise ProjectError(f"The project '{project_root}' has no cameras yet ({path} is missing).",
                            "Run `cloudstudio ingest` on a video or photo folder first.")
+    from cloudstudio.io.file_schemas import SCENE_FIX, damaged, parse_scene_file, read_json
+    doc = parse_scene_file(read_json(path, "camera file", SCENE_FIX), path, SCENE_SCHEMA)
+    frames_dir = Path(project_root) / "frames"
+    c2w = np.asarray(doc.c2w, np.float64).reshape(-1, 4, 4)
+    names = list(doc.frames)
+    up, norm = np.asarray(doc.up, np.float64), np.asarray(doc.normalization, np.float64)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        if doc.get("schema", 0) > SCENE_SCHEMA:
-            raise ProjectError(f"'{path}' was written by a newer cloudstudio.", "Update cloudstudio.")
-        frames_dir = Path(project_root) / "frames"
-        c2w = np.asarray(doc["c2w"], np.float64).reshape(-1, 4, 4)
-        intr = [Intrinsics.from_dict(d) for d in doc["intrinsics"]]
-        names = list(doc["frames"])
-        if not (len(names) == len(intr) == len(c2w)) or not np.isfinite(c2w).all():
-            raise ValueError("frames, intrinsics and c2w disagree or hold non-finite numbers")
-        up = np.asarray(doc["up"], np.float64).reshape(3)
-        norm = np.asarray(doc["normalization"], np.float64).reshape(4, 4)
-    except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
-        raise ProjectError(f"The camera file '{path}' is damaged ({exc}).",
-                           "Run `cloudstudio ingest` again to recompute the cameras.") from exc
-    xyz, rgb = read_points_ply(path.with_name("points.ply"))
+        intr = [Intrinsics.from_dict(d) for d in doc.intrinsics]
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise damaged(path, "camera file", f"'intrinsics': {exc}", SCENE_FIX) from None
+    xyz, rgb = _read_points(path.with_name("points.ply"))
     scene = SceneData(image_paths=[frames_dir / n for n in names], intrinsics=intr, c2w=c2w,
                       points=xyz, point_colors=rgb, up=up, train_indices=[], test_indices=[],
-                      metadata={"normalization": norm.tolist(), "stats": doc.get("stats", {})})
+                      metadata={"normalization": norm.tolist(), "stats": doc.stats})
     scene.split(holdout_every=holdout_every)
     return scene
+
+
+def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """sfm/points.ply (its header checked before anything is allocated), or ProjectError."""
+    from cloudstudio.io.errors import InputError
+    from cloudstudio.io.file_schemas import SCENE_FIX
+    from cloudstudio.io.validate import check_ply_header
+    if not path.is_file():
+        raise ProjectError(f"The project's point file '{path}' is missing.", SCENE_FIX)
+    try:
+        check_ply_header(path)
+        return read_points_ply(path)
+    except InputError as exc:
+        raise ProjectError(exc.what, SCENE_FIX) from None
+    except Exception as exc:  # trimesh raises many types for a damaged file
+        raise ProjectError(f"The project's point file '{path}' is damaged ({str(exc)[:200]}).",
+                           SCENE_FIX) from None

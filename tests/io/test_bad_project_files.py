@@ -1,5 +1,5 @@
-"""Bad-input corpus for the project's own files (issue 21): project.json, labels/segments.json +
-field.npz, model/checkpoint.pt (its metadata and its tensors), model/config.json and
+"""Bad-input corpus for the project's own files (issue 21): project.json, sfm/scene.json +
+points.ply, labels/segments.json + field.npz, model/checkpoint.pt (its metadata and its tensors), model/config.json and
 model/checkpoint.json, generated in tmp_path from one tiny trained project.
 
 Every case breaks one file and asserts that its loader raises the project's UserError
@@ -133,6 +133,54 @@ PROJECT_CASES = {
 def test_damaged_project_json_is_refused(project: Path, name: str) -> None:
     PROJECT_CASES[name](project)
     assert_refused(lambda: Project.open(project), "project.json")
+
+
+# ---------------------------------------------------------------------------- sfm/
+def _scene(mutate: Callable[[dict], None]) -> Callable[[Path], None]:
+    def apply(project: Path) -> None:
+        path = project / "sfm" / "scene.json"
+        doc = json.loads(path.read_text())
+        mutate(doc)
+        path.write_text(json.dumps(doc, allow_nan=True))
+    return apply
+
+
+SCENE_CASES = {
+    "scene-garbage": (_raw("sfm/scene.json", b"{\x00"), "scene.json"),
+    "scene-deep": (_raw("sfm/scene.json", b"[" * 100_000), "scene.json"),
+    "scene-a-list": (_raw("sfm/scene.json", b"[]"), "scene.json"),
+    "scene-newer": (_scene(lambda d: d.__setitem__("schema", 9)), "scene.json"),
+    "scene-schema-string": (_scene(lambda d: d.__setitem__("schema", "1")), "scene.json"),
+    "scene-no-c2w": (_scene(lambda d: d.pop("c2w")), "scene.json"),
+    "scene-c2w-nan": (_scene(lambda d: d["c2w"][0][0].__setitem__(0, float("nan"))), "scene.json"),
+    "scene-c2w-3x4": (_scene(lambda d: d["c2w"][0].pop()), "scene.json"),
+    "scene-c2w-string": (_scene(lambda d: d.__setitem__("c2w", "identity")), "scene.json"),
+    "scene-one-c2w-short": (_scene(lambda d: d["c2w"].pop()), "scene.json"),
+    "scene-frames-number": (_scene(lambda d: d.__setitem__("frames", 5)), "scene.json"),
+    "scene-frames-empty": (_scene(lambda d: d.update(frames=[], intrinsics=[], c2w=[])), "scene.json"),
+    "scene-intrinsics-string": (_scene(lambda d: d["intrinsics"].__setitem__(0, "x")), "scene.json"),
+    "scene-intrinsics-no-fx": (_scene(lambda d: d["intrinsics"][0].pop("fx")), "scene.json"),
+    "scene-intrinsics-negative": (_scene(lambda d: d["intrinsics"][0].__setitem__("width", -5)),
+                                  "scene.json"),
+    "scene-up-zero": (_scene(lambda d: d.__setitem__("up", [0, 0, 0])), "scene.json"),
+    "scene-normalization-2x2": (_scene(lambda d: d.__setitem__("normalization", [[1, 0], [0, 1]])),
+                                "scene.json"),
+    "points-missing": (lambda p: (p / "sfm" / "points.ply").unlink(), "points.ply"),
+    "points-garbage": (_raw("sfm/points.ply", b"ply\nformat garbage\n"), "points.ply"),
+    "points-empty": (_raw("sfm/points.ply", b""), "points.ply"),
+    "points-claims-a-billion": (_raw("sfm/points.ply", b"ply\nformat binary_little_endian 1.0\n"
+                                     b"element vertex 1000000000\nproperty float x\n"
+                                     b"property float y\nproperty float z\nend_header\n"),
+                                "points.ply"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SCENE_CASES))
+def test_damaged_cameras_are_refused(project: Path, name: str) -> None:
+    from cloudstudio.nerf.data import load_project_scene
+    breaks, names = SCENE_CASES[name]
+    breaks(project)
+    assert_refused(lambda: load_project_scene(project), names)
 
 
 # ---------------------------------------------------------------------------- labels
@@ -323,7 +371,8 @@ def test_the_cli_says_what_is_damaged(project: Path, name: str, argv: list[str],
 
 
 def test_corpus_size() -> None:
-    n = (len(PROJECT_CASES) + len(LABEL_CASES) + len(CHECKPOINT_CASES) + len(CONFIG_CASES) + 5 + 5)
+    n = (len(PROJECT_CASES) + len(SCENE_CASES) + len(LABEL_CASES) + len(CHECKPOINT_CASES)
+         + len(CONFIG_CASES) + 5 + 5)
     assert n >= 100, n
 
 
