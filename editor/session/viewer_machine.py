@@ -43,6 +43,7 @@ from .machines import (AskControl, ClockEstimate, CloseConnection, Connected, Fo
                        MachineBase, Malformed, Notify, PoseFilter, ProtocolViolation, Received,
                        Reconnect, SceneProgress, SceneReady, SendTo, SessionConfig, ShowPose,
                        TimerFired)
+from .names import clean_name
 
 
 class ViewerState(enum.Enum):
@@ -244,7 +245,7 @@ class ViewerMachine(MachineBase):
         elif m.protocol_version != PROTOCOL_VERSION:
             self._post(HostRefused(f"host protocol {m.protocol_version}, ours {PROTOCOL_VERSION}"))
         else:
-            self.host_name, self._greeted = m.peer_name, True
+            self.host_name, self._greeted = clean_name(m.peer_name, "host"), True
             self._post(HostAccepted())
 
     def _take_label(self, ev: Received) -> None:
@@ -350,7 +351,8 @@ class ViewerMachine(MachineBase):
         self._emit(Notify("leading"))
 
     def _notify_following(self, ev: Any) -> None:
-        self._emit(Notify("following", (self.leader,)))
+        # a label the host made already; cleaned again, as any text a peer sends for display
+        self._emit(Notify("following", (clean_name(self.leader, "host"),)))
 
     def _request_control(self, ev: AskControl) -> None:
         self._send(RequestControl(self.epoch))

@@ -172,3 +172,15 @@ def test_a_viewer_leads_by_its_label_not_its_asked_name():
 def test_viewers_make_distinct_random_ids():
     ids = {ViewerMachine("v", Clock(), None).client_id for _ in range(50)}
     assert len(ids) == 50 and all(len(i) == CLIENT_ID_BYTES for i in ids)
+
+
+def test_a_viewer_shows_peer_names_cleaned():
+    viewer = ViewerMachine("Ana", Clock(), type("C", (), {"has": lambda self, sha: True})(),
+                           client_id=ID2)
+    viewer.handle(Join())
+    viewer.handle(Connected("c1"))
+    viewer.handle(Received("c1", Hello(P, "Ho\u202est", Role.HOST, bytes(16))))
+    viewer.handle(Received("c1", Welcome("Ana")))
+    viewer.handle(Received("c1", BytesScene(DATA, "room").offer()))
+    effects = viewer.handle(Received("c1", ControlState(2, "B\u200bo\u2067")))
+    assert Notify("following", ("Bo",)) in effects and viewer.host_name == "Host"
