@@ -1,0 +1,98 @@
+"""Registration of a new capture into a project's frozen camera frame (io/register.py, issue 20):
+a second walk through a synthetic room lands on its ground-truth poses with every old camera
+untouched; a capture of something else is refused and writes nothing."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cloudstudio.io.cameras import rotation_error_deg
+from cloudstudio.io.errors import InputError
+from cloudstudio.io.register import RegisterConfig, new_intrinsics, pairs_to_match, register_source
+from cloudstudio.io.scenefile import load_scene
+
+from helpers.update_rooms import new_capture, old_project
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    base = tmp_path_factory.mktemp("register")
+    files, proj = old_project(base)
+    return base, files, proj
+
+
+def test_pairs_known_answer() -> None:
+    # 3 old, 2 new, overlaps 1: old neighbours (0,1)(1,2), new neighbours (3,4), then each new
+    # frame with every old one
+    cfg = RegisterConfig(old_overlap=1, new_overlap=1)
+    assert pairs_to_match(3, 2, cfg) == [(0, 1), (1, 2), (3, 4), (0, 3), (1, 3), (2, 3), (0, 4), (1, 4), (2, 4)]
+    # at most 4 new x old pairs: 2 evenly spaced old frames (0 and 2) per new frame
+    cfg.max_new_old_pairs = 4
+    assert pairs_to_match(3, 2, cfg)[3:] == [(0, 3), (2, 3), (0, 4), (2, 4)]
+
+
+def test_new_intrinsics_share_or_scale_the_old_camera() -> None:
+    from cloudstudio.io.cameras import Intrinsics
+    old = [Intrinsics(160, 120, 114.0, 114.0, 80.0, 60.0)]
+    assert new_intrinsics(old, 160, 120) is old[0]
+    assert new_intrinsics(old, 320, 240).fx == 228.0  # same aspect: scaled x2
+    with pytest.raises(InputError, match="fits none of the project's cameras"):
+        new_intrinsics(old, 120, 160)  # portrait
+
+
+def test_second_walk_registers_in_the_old_frame(room) -> None:
+    base, files, proj = room
+    before_files = _tree_digest(proj)
+    old_c2w = load_scene(proj).c2w.copy()
+    new = new_capture(base / "walk2", files.gt, n=8, seed=5)
+    reg = register_source(proj, new.folder, base / "work-walk2")
+    assert reg.registered == 8 == reg.total and reg.unregistered == []
+    gt = new.c2w[[int(n[:5]) for n in reg.names]]
+    rot = rotation_error_deg(reg.c2w[:, :3, :3], gt[:, :3, :3])
+    centre = np.linalg.norm(reg.c2w[:, :3, 3] - gt[:, :3, 3], axis=1)
+    extent = float(np.linalg.norm(np.ptp(old_c2w[:, :3, 3], axis=0)))
+    print(f"rotation error median {np.median(rot):.3f} max {rot.max():.3f} deg; centre error median "
+          f"{np.median(centre) * 1000:.1f} mm ({np.median(centre) / extent:.2%} of the camera extent "
+          f"{extent:.2f} m); reprojection median {np.median(reg.reprojection_error_px):.3f} px; "
+          f"old cameras moved in COLMAP's model {reg.old_cameras_moved:.2g}; {reg.seconds}")
+    # measured at 160x120 px: median 0.04 deg, max 0.16 deg, 3.7 mm (the issue's targets are
+    # 0.2 deg and 0.5 % of the extent)
+    assert np.median(rot) < 0.2 and rot.max() < 0.4, rot
+    assert np.median(centre) < 0.005 * extent, centre
+    assert (reg.reprojection_error_px < 1.0).all() and (reg.observations >= 30).all()
+    # the old cameras: the project's own poses, bit for bit, and COLMAP held them (to rounding)
+    assert np.array_equal(reg.old_c2w, old_c2w)
+    assert np.array_equal(load_scene(proj).c2w, old_c2w)
+    assert reg.old_cameras_moved <= 1e-12
+    assert _tree_digest(proj) == before_files  # the project is only read
+    assert len(reg.points) > 100
+
+
+@pytest.mark.parametrize("what", ["noise", "other-room"])
+def test_capture_of_something_else_is_refused(room, what: str) -> None:
+    import cv2
+    base, _files, proj = room
+    before_files = _tree_digest(proj)
+    folder = base / f"new-{what}"
+    if what == "noise":
+        folder.mkdir()
+        rng = np.random.default_rng(0)
+        for i in range(8):
+            noise = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+            cv2.imwrite(str(folder / f"{i:05d}.png"), cv2.GaussianBlur(noise, (3, 3), 0))
+    else:  # another room (bedroom layout, seed 7): textured, but nothing of the project's room
+        from cloudstudio.io.synthetic import write_scene
+        write_scene(base / "other", "room-bedroom-7", n_views=8, width=160, height=120, holdout_every=0)
+        folder = base / "other" / "images"
+    with pytest.raises(InputError, match="does not fit the project's room: 0 of 8"):
+        register_source(proj, folder, base / f"work-{what}")
+    assert _tree_digest(proj) == before_files
