@@ -42,18 +42,51 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from cloudstudio.editor.workflow import print_result, run_demo_flow
+    from cloudstudio.nerf.trainer import TrainControl
     bars = StageBars(not args.quiet)
     train_bar = _TrainBar(args.minutes, not args.quiet)
+    control, stage = TrainControl(), {"now": "rest"}
     try:
-        result = run_demo_flow(Path(args.out), minutes=args.minutes, rebuild=args.rebuild,
-                               exports=not args.no_export, progress=bars, on_train_progress=train_bar)
+        # as in `train`: Ctrl-C while training stops after the step and saves, then the demo ends
+        with _ctrl_c_cancels(control, lambda: stage["now"] == "train"):
+            result = run_demo_flow(Path(args.out), minutes=args.minutes, rebuild=args.rebuild,
+                                   exports=not args.no_export, progress=bars, control=control,
+                                   on_train_progress=train_bar,
+                                   on_stage=lambda name: stage.__setitem__("now", name))
     finally:
         bars.close()
         train_bar.close()
     print_result(result)
+    if control.cancelled:
+        print("Stopped by Ctrl-C: the model is saved; `cloudstudio demo` again resumes it.", file=sys.stderr)
+        return 130
     if args.no_gui:
         return 0
     return _open_editor(result.project, args.lang)
+
+
+@contextlib.contextmanager
+def _ctrl_c_cancels(control, training: Callable[[], bool]):
+    """For the block: a Ctrl-C while ``training()`` cancels `control` (the training stops after
+    its step and saves; what follows is skipped), any other Ctrl-C (or a second one) raises
+    KeyboardInterrupt. Main thread only."""
+    import signal
+    import threading
+
+    def on_sigint(signum, frame):
+        if control.cancelled or not training():
+            raise KeyboardInterrupt
+        print("\nStopping after this step and saving (Ctrl-C again to abort)...", file=sys.stderr)
+        control.cancel()
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class _TrainBar:

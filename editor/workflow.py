@@ -61,6 +61,7 @@ def train_project(project: Path, preset: str = DEMO_PRESET, minutes: float | Non
     so re-running the demo never throws a model away. ``on_progress(nerf.trainer.Progress)`` runs on
     this thread after every step."""
     from cloudstudio.nerf.proxy import try_save_trainer_proxy
+    from cloudstudio.nerf.trainer import StopReason
     from cloudstudio.nerf.training import build_trainer, resume_or_preset, run_record, train_stage
 
     project = Path(project)
@@ -70,9 +71,10 @@ def train_project(project: Path, preset: str = DEMO_PRESET, minutes: float | Non
     resumed = trainer.resume()
     with train_stage(project, trainer, cfg, resumed, "train (demo)") as record:
         summary = trainer.run(on_progress)
-        why = try_save_trainer_proxy(project, trainer)  # the editor shows it on opening, no bake
-        if why is not None:
-            logging.getLogger(__name__).warning("could not save the viewport proxy: %s", why)
+        if summary.reason is not StopReason.CANCELLED:  # a cancel (Ctrl-C) means stop now
+            why = try_save_trainer_proxy(project, trainer)  # the editor shows it on opening, no bake
+            if why is not None:
+                logging.getLogger(__name__).warning("could not save the viewport proxy: %s", why)
         record.update(run_record(trainer, summary))
         return dict(record)
 
@@ -88,13 +90,22 @@ def export_project(project: Path, targets=(("pointcloud", "ply"), ("mesh", "ply"
 
 
 def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = False, exports: bool = True,
-                  progress: Progress | None = None, control=None, on_train_progress: Callable | None = None
-                  ) -> FlowResult:
-    """Demo room -> cameras -> cpu-fast field for ``minutes`` -> point cloud and mesh exports."""
+                  progress: Progress | None = None, control=None, on_train_progress: Callable | None = None,
+                  on_stage: Callable[[str], None] | None = None) -> FlowResult:
+    """Demo room -> cameras -> cpu-fast field for ``minutes`` -> point cloud and mesh exports;
+    a cancelled ``control`` (nerf.trainer.TrainControl) ends it after training's save.
+    ``on_stage(name)`` hears "train" before the training and "rest" after it (the CLI's Ctrl-C
+    cancels the training but interrupts anything else)."""
     project, lines = ensure_demo_project(out, rebuild, progress)
     result = FlowResult(project, list(lines))
     if minutes > 0:
-        rec = train_project(project, DEMO_PRESET, minutes, control, on_train_progress)
+        if on_stage is not None:
+            on_stage("train")
+        try:
+            rec = train_project(project, DEMO_PRESET, minutes, control, on_train_progress)
+        finally:
+            if on_stage is not None:
+                on_stage("rest")
         result.train_record = rec
         psnr = "n/a" if rec.get("eval_psnr") is None else f"{rec['eval_psnr']:.2f} dB"
         result.lines.append(f"Trained:            {rec['steps']} steps, {rec['train_seconds'] / 60:.1f} min "
@@ -105,6 +116,9 @@ def run_demo_flow(out: Path, minutes: float = DEMO_MINUTES, rebuild: bool = Fals
             rays = _preset(rec["preset"]).train_num_rays_per_batch * rec["steps"] / rec["train_seconds"]
             result.lines.append(f"Speed:              {rays:.0f} rays/s with "
                                 f"{ComputePlan.from_dict(rec['compute_plan']).describe()}")
+    if control is not None and control.cancelled:
+        result.lines.append("Stopped:            the model is saved; the exports were skipped")
+        return result
     if exports and minutes > 0:
         t0 = time.perf_counter()
         for path in export_project(project, progress=progress):

@@ -1,5 +1,5 @@
-"""Ctrl-C (issue 21): `train` (also --final-eval), `segment` and `export` exit 130 within 3 s of a
-SIGINT, say what they kept, and leave the project loadable with no temporary leftovers.
+"""Ctrl-C (issue 21): `train` (also --final-eval), `segment`, `export` and `demo` exit 130 within 3 s
+of a SIGINT, say what they kept, and leave the project loadable with no temporary leftovers.
 
 Each command runs in a subprocess on a tiny imported project. A run is made long enough to be
 interrupted by a small wrapper that repeats one stage's real work (the wrapped function is
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,14 +25,18 @@ pytestmark = pytest.mark.slow  # a scene, an import, a short training and five s
 
 LIMIT_S = 3.0
 
-# argv[1]: "module:function" to slow down ("-" for none), argv[2]: "repeat" (call it 50 times:
-# real work), "hang" (a native call of ~a minute before it); argv[3:]: the cloudstudio argv
+# argv[1]: "module:function" (or "module:Class.method") to slow down ("-" for none), argv[2]:
+# "repeat" (call it 50 times: real work), "hang" (a native call of ~a minute before it), "mark"
+# (only print the marker); argv[3:]: the cloudstudio argv
 WRAPPER = r"""
 import importlib, sys
 target, how, argv = sys.argv[1], sys.argv[2], sys.argv[3:]
 if target != "-":
-    mod_name, fn_name = target.split(":")
+    mod_name, path = target.split(":")
     mod = importlib.import_module(mod_name)
+    *owners, fn_name = path.split(".")
+    for name in owners:
+        mod = getattr(mod, name)
     real = getattr(mod, fn_name)
     if how == "hang":
         import numpy as np
@@ -147,6 +152,21 @@ def test_export_stops_within_3_s(project: Path) -> None:
     exports = project / "exports"
     assert not exports.exists() or not any(exports.iterdir())  # nothing half-written
     assert_loads(project)
+
+
+def test_demo_training_stops_saving_within_3_s(project: Path, tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    shutil.copytree(project, out / "demo-project")  # the demo reuses a project that is there
+    config = out / "demo-project" / "model" / "config.json"  # the demo trains by --minutes alone
+    config.write_text(json.dumps({**json.loads(config.read_text()), "max_steps": None}))
+    before = assert_loads(out / "demo-project")
+    rc, dt, text = interrupt(["demo", "--out", str(out), "--no-gui", "-q", "--minutes", "10"],
+                             "cloudstudio.nerf.trainer:Trainer.step", how="mark", after_s=0.5)
+    assert rc == 130, text
+    assert dt <= LIMIT_S, f"{dt:.2f} s\n{text}"
+    assert "the exports were skipped" in text and "the model is saved" in text
+    assert not any((out / "demo-project" / "exports").iterdir())
+    assert assert_loads(out / "demo-project") > before
 
 
 def test_a_command_stuck_in_native_code_is_ended_at_the_deadline(project: Path) -> None:
