@@ -217,7 +217,7 @@ class ColmapModel:
     images: list[ColmapImage]
     xyz: np.ndarray | None   # (M, 3) float32
     rgb: np.ndarray | None   # (M, 3) uint8
-    errors: np.ndarray | None = None  # (M,) float32: each point's mean reprojection error, px
+    errors: np.ndarray | None = None  # (M,) float64: each point's mean reprojection error, px
 
     def mean_reprojection_error(self) -> float | None:
         """Mean of the points' reprojection errors (px; COLMAP's own figure), None without
@@ -343,7 +343,7 @@ def _read_points_bin(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = r.count("3D points", _PT_HEAD.size + 8)
         xyz = np.empty((n, 3), np.float64)  # n is bounded by the file size (>= 51 bytes a point)
         rgb = np.empty((n, 3), np.uint8)
-        err = np.empty(n, np.float32)
+        err = np.empty(n, np.float64)  # the file's doubles: a float32 overflows on garbage
         for k in range(n):
             _pid, x, y, z, cr, cg, cb, e = r.take(_PT_HEAD, "a 3D point record")
             xyz[k] = (x, y, z)
@@ -431,7 +431,7 @@ def _read_points_txt(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rgb.append(colour)
         err.append(_numbers(tok[7:8], path, no)[0])
     return (np.array(xyz, np.float64).reshape(-1, 3), np.array(rgb, np.uint8).reshape(-1, 3),
-            np.array(err, np.float32))
+            np.array(err, np.float64))
 
 
 def read_colmap_model(sparse_dir: Path) -> ColmapModel:
