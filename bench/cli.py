@@ -35,6 +35,8 @@ def add_bench_parsers(bsub) -> None:
     add_panoptic_parsers(bsub)
     from cloudstudio.bench.export import add_bench_parser as add_export
     add_export(bsub)
+    from cloudstudio.bench.edit import add_parser as add_edit
+    add_edit(bsub)
     add_session_parser(bsub)
     add_editor_parser(bsub)
 

@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cloudstudio.editor.commands import DeleteObject, EditStack, load_edits, record_from_json, record_to_json, store_edits
+from cloudstudio.editor.commands import (DeleteObject, EditStack, load_edits, record_from_json, record_to_json,
+                                         store_edits)
 from cloudstudio.io.errors import InputError
 
 EDITS_DIR, BASE = "edits", "base"
