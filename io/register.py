@@ -88,6 +88,8 @@ class Registration:
             old_cameras_moved: max |change| of the old cameras' quaternion and translation in
             COLMAP's model after registration (rounding only, at most 1e-12: checked).
         points: (P, 3) float32 3D points seen by the new frames (capture frame).
+        observed: per registered frame, (uv (K, 2) its keypoints in pixels, corner origin; xyz
+            (K, 3) float64 the 3D points they see): the sparse depth the new views agree on.
     """
 
     names: list[str]
@@ -101,6 +103,7 @@ class Registration:
     old_c2w: np.ndarray
     old_cameras_moved: float
     points: np.ndarray
+    observed: list = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -279,24 +282,28 @@ def _check_frozen(before: dict, rec) -> float:
     return worst
 
 
-def _frame_errors(rec, image_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(mean reprojection error px (N,), observations (N,), points seen (P, 3)) of the images."""
-    errors, counts, seen = [], [], set()
+def _frame_errors(rec, image_ids: Sequence[int]):
+    """(mean reprojection error px (N,), observations (N,), points seen (P, 3), per image its
+    (uv (K, 2) keypoints, xyz (K, 3) their points)) of the images."""
+    errors, counts, seen, obs = [], [], set(), []
     for image_id in image_ids:
         image = rec.image(image_id)
         cam, pose = rec.cameras[image.camera_id], image.cam_from_world()
-        res = []
+        res, uvs, xyzs = [], [], []
         for p2 in image.points2D:
             if p2.has_point3D():
                 xyz = rec.points3D[p2.point3D_id].xyz
                 uv = cam.img_from_cam(pose * xyz)
                 if uv is not None:
                     res.append(float(np.linalg.norm(np.asarray(uv) - p2.xy)))
+                    uvs.append(np.asarray(p2.xy, np.float64))
+                    xyzs.append(np.asarray(xyz, np.float64))
                 seen.add(p2.point3D_id)
         errors.append(float(np.mean(res)) if res else float("nan"))
         counts.append(len(res))
+        obs.append((np.array(uvs).reshape(-1, 2), np.array(xyzs).reshape(-1, 3)))
     pts = np.array([rec.points3D[i].xyz for i in sorted(seen)], np.float32).reshape(-1, 3)
-    return np.array(errors), np.array(counts, np.int64), pts
+    return np.array(errors), np.array(counts, np.int64), pts, obs
 
 
 def _refusal(db: Path, new_names: Sequence[str], n_registered: int, config: RegisterConfig) -> InputError:
@@ -399,14 +406,14 @@ def register_capture(old_frames: Sequence[Path], old_intrinsics: Sequence[Intrin
     order = [n for n in new_names if n in new_ids]
     c2w = np.stack([np.linalg.inv(np.vstack([rec.image(new_ids[n]).cam_from_world().matrix(),
                                              [0.0, 0.0, 0.0, 1.0]])) for n in order])
-    errors, counts, points = _frame_errors(rec, [new_ids[n] for n in order])
+    errors, counts, points, obs = _frame_errors(rec, [new_ids[n] for n in order])
     by_name = dict(zip(new_names, zip(new_frames, new_intr)))
     result = Registration(names=[n.split("/", 1)[1] for n in order], frames=[by_name[n][0] for n in order],
                           intrinsics=[by_name[n][1] for n in order], c2w=c2w,
                           reprojection_error_px=errors, observations=counts,
                           unregistered=[n.split("/", 1)[1] for n in new_names if n not in new_ids],
                           total=len(new_frames), old_c2w=old_c2w, old_cameras_moved=moved,
-                          points=points, seconds=seconds)
+                          points=points, observed=obs, seconds=seconds)
     _log.info("register: %s", result.summary())
     return result
 

@@ -1,0 +1,1 @@
+"""Updating a trained room from a new capture (issue 20): what changed (``change``)."""
