@@ -12,8 +12,9 @@ what was captured), and minimises
   + depth_mult * DS-NeRF depth loss (nerf.losses.ds_nerf_depth_loss, every level) on changed rays
     with a depth target, + expected_depth_mult * |expected depth - target| / target there
   + nerfacto's interlevel and distortion terms (the proposal samplers follow the new geometry)
-  + empty_mult * mean log(1 + density) of the field and of the proposal networks at
-    ``empty_batch`` of the ``empty`` points.
+  + empty_mult * mean log(1 + density) of the field and of the proposal networks at those of
+    ``empty_batch`` drawn ``empty`` points whose density is above ``empty_threshold`` (air is
+    left alone: its cells share hash entries with the rest of the room).
 
 Only field and proposal parameters move (Adam, ``lr``); camera refinement stays as trained. The
 run stops at ``max_steps``, after ``max_seconds`` or when ``cancel`` is set; the model is changed
@@ -68,6 +69,7 @@ class ReoptConfig:
     expected_depth_mult: float = 0.1
     empty_mult: float = 0.1
     empty_batch: int = 4096
+    empty_threshold: float = 1.0  # model-unit density below which a point counts as empty already
     seed: int = 0
 
 
@@ -125,7 +127,10 @@ def _step_loss(model, data, changed: ChangedPixels, empty: torch.Tensor | None, 
     if empty is not None and len(empty):
         pts = empty[torch.randint(0, len(empty), (cfg.empty_batch,), generator=gen)].to(device)
         dens = [model.field.density(pts)[0]] + [net(pts) for net in model.proposal_networks]
-        loss = loss + cfg.empty_mult * torch.stack([torch.log1p(d).mean() for d in dens]).sum()
+        # only where there is density to remove: the region's cells share hash entries with the
+        # whole room, and Adam would turn even the tiny gradients of empty air into full steps there
+        terms = [(torch.log1p(d) * (d.detach() > cfg.empty_threshold)).mean() for d in dens]
+        loss = loss + cfg.empty_mult * torch.stack(terms).sum()
     return loss
 
 
