@@ -112,3 +112,31 @@ def test_no_change_under_an_exposure_change_finds_almost_nothing(room) -> None:
     assert frac <= 0.01, frac
     for c in changes:  # the colour map took the gain: diagonal ~ GAIN
         np.testing.assert_allclose(np.diag(c.colour_map[:, :3]), GAIN, atol=0.03)
+
+
+def test_change_masks_render_the_field_at_the_registered_poses(room) -> None:
+    # plumbing of the field path: register a second walk, render a (2-step) field at each new
+    # pose, one mask per registered frame with the frames' sparse depth; progress and cancel
+    import threading
+
+    from cloudstudio.io.register import register_source
+    from cloudstudio.nerf.render_api import TrainedModel
+    from cloudstudio.nerf.training import build_trainer
+    from cloudstudio.nerf.update.change import change_masks
+
+    from helpers.training import tiny_config
+    base, files, proj = room
+    new = new_capture(base / "walk-shelf", files.gt, n=6, seed=5, edit=Remove(7), gain=GAIN)
+    reg = register_source(proj, new.folder, base / "work-shelf")
+    assert reg.registered == 6
+    trainer = build_trainer(proj, tiny_config(max_steps=2), plan=None)
+    tm = TrainedModel.from_trainer(trainer)
+    done: list[int] = []
+    changes = change_masks(tm, reg, progress=lambda d, t: done.append(d))
+    assert done == [1, 2, 3, 4, 5, 6] and len(changes) == 6
+    for c in changes:
+        assert c.mask.shape == (120, 160) and c.mask.dtype == bool
+        assert c.depth_changed is not None and np.isfinite(c.threshold)
+    stop = threading.Event()
+    stop.set()
+    assert change_masks(tm, reg, cancel=stop) is None
