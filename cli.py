@@ -247,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     from cloudstudio.nerf.cli_commands import add_parsers as add_nerf
     add_nerf(sub)
+    from cloudstudio.nerf.update.cli_commands import add_parsers as add_update
+    add_update(sub)
     from cloudstudio.nerf.doctor_cli import add_parsers as add_doctor
     add_doctor(sub)
     from cloudstudio.segmentation.cli_commands import add_parsers as add_segment
