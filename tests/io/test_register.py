@@ -96,3 +96,43 @@ def test_capture_of_something_else_is_refused(room, what: str) -> None:
     with pytest.raises(InputError, match="does not fit the project's room: 0 of 8"):
         register_source(proj, folder, base / f"work-{what}")
     assert _tree_digest(proj) == before_files
+
+
+BEER = __import__("cloudstudio.bench.data", fromlist=["data_dir"]).data_dir() / "beer"
+
+
+@pytest.mark.skipif(not (BEER / "sparse" / "0").is_dir(), reason="shared data not present")
+def test_real_capture_registers_against_the_reference_cameras(tmp_path: Path) -> None:
+    # beer (a phone video of a can): the reference COLMAP model's even frames are the old,
+    # fixed cameras, its odd frames the new capture, at half size (360x640)
+    import cv2
+    from cloudstudio.io.dataset import load_colmap_model
+    from cloudstudio.io.register import register_capture
+    scene = load_colmap_model(BEER / "sparse" / "0", BEER / "images")
+    (tmp_path / "img").mkdir()
+    paths = []
+    for p in scene.image_paths:
+        im = cv2.imread(str(p))
+        im = cv2.resize(im, (im.shape[1] // 2, im.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(tmp_path / "img" / p.name), im, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        paths.append(tmp_path / "img" / p.name)
+    intr = [k.scaled(0.5) for k in scene.intrinsics]
+    old, new = list(range(0, len(paths), 2)), list(range(1, len(paths), 2))
+    old_c2w = scene.c2w[old].copy()
+    reg = register_capture([paths[i] for i in old], [intr[i] for i in old], old_c2w,
+                           [paths[i] for i in new], tmp_path / "work")
+    assert reg.registered == len(new) and np.array_equal(reg.old_c2w, old_c2w)
+    assert reg.old_cameras_moved <= 1e-12
+    gt = scene.c2w[[new[[paths[i].name for i in new].index(n)] for n in reg.names]]
+    rot = rotation_error_deg(reg.c2w[:, :3, :3], gt[:, :3, :3])
+    centre = np.linalg.norm(reg.c2w[:, :3, 3] - gt[:, :3, 3], axis=1)
+    extent = float(np.linalg.norm(np.ptp(scene.c2w[:, :3, 3], axis=0)))
+    print(f"beer: {reg.registered}/{len(new)}, rotation median {np.median(rot):.3f} deg, centre "
+          f"median {np.median(centre) / extent:.3%} of the extent; off by > 1 deg: "
+          f"{[n for n, a in zip(reg.names, rot) if a > 1]}")
+    # measured: median 0.13 deg, 0.24-0.26 % of the extent; 0053 is off (179 deg), in one run of
+    # two 0035 too (36 deg; multi-threaded RANSAC is not deterministic):
+    # the reference model itself folds there (0034 -> 0035 turns 170 deg, 0052 -> 0053 167 deg,
+    # its other neighbours ~10 deg), and a new frame follows the fixed old frames it matches
+    assert np.median(rot) < 0.3 and np.median(centre) < 0.005 * extent
+    assert (rot < 1.0).mean() >= 0.9
