@@ -11,14 +11,17 @@ For each registered new view (``io/register.py``: the pose is in the old, frozen
    within the inlier threshold (trimmed least squares), so a global exposure / white-balance
    change of the new capture is absorbed and a changed region does not bend the fit; residual =
    Euclidean RGB distance of the photo to the mapped render, both blurred by ``blur_sigma_px`` so
-   sub-pixel pose error and the field's softness do not make edges look changed;
+   sub-pixel pose error and the field's softness do not make edges look changed; a second,
+   coarse residual (both blurred by ``seed_sigma_px``) seeds the changed regions: a field's
+   errors on fine texture average out there, a changed object's colour does not;
 3. depth (optional): a depth the new views agree on, e.g. the new frames' triangulated points
    (``Registration.observed``: sparse), against the field's; relative difference
    |d_new - d_old| / d_old, each observation dilated to a ``depth_radius_px`` disc;
 4. thresholds from the image's own residuals: median + ``k_mad`` x 1.4826 x MAD over the
    comparable pixels, never below the ``*_floor`` (quantisation and rendering noise; with an exact
-   render the MAD is ~0 and the floor alone decides); hysteresis: a pixel over the strong
-   threshold seeds a region that grows through pixels over ``weak_ratio`` x it;
+   render the MAD is ~0 and the floor alone decides); hysteresis: a pixel of the coarse residual
+   over its threshold seeds a region that grows through pixels of the fine residual over
+   ``weak_ratio`` x the fine threshold (and a disagreeing depth observation seeds one too);
 5. morphological cleanup (OpenCV): opening with a ``open_px`` disc (specks and one-pixel edge
    lines), closing with ``close_px`` (holes), components under ``min_region_fraction`` of the image
    dropped.
@@ -48,12 +51,13 @@ class ChangeConfig:
 
     min_accumulation: float = 0.9    # field pixels at least this opaque are compared
     saturated: float = 0.995         # photo pixels with a channel at or above this are not compared
-    blur_sigma_px: float = 1.0       # both images blurred before the colour residual
+    blur_sigma_px: float = 1.0       # both images blurred before the (fine) colour residual
+    seed_sigma_px: float = 3.0       # ... and this much for the coarse residual that seeds regions
     fit_rounds: int = 3              # trimmed least-squares rounds of the colour map
     k_mad: float = 6.0               # threshold = median + k_mad * 1.4826 * MAD ...
     colour_floor: float = 0.08       # ... never below this (RGB distance, 0..sqrt 3)
     depth_floor: float = 0.1         # ... nor this (relative depth difference)
-    weak_ratio: float = 0.5          # hysteresis: a region grows through pixels over ratio x threshold
+    weak_ratio: float = 0.6          # hysteresis: a region grows through pixels over ratio x threshold
     depth_radius_px: int = 3         # a sparse depth observation speaks for a disc this wide
     open_px: int = 1                 # opening disc radius (px; 0: none)
     close_px: int = 2                # closing disc radius (px; 0: none)
@@ -180,14 +184,17 @@ def change_mask(new_rgb: np.ndarray, old_rgb: np.ndarray, old_depth: np.ndarray,
         raise ValueError(f"photo {new.shape} and render {old.shape} differ in size")
     comparable = (np.asarray(old_accumulation) >= config.min_accumulation) \
         & (new.max(axis=2) < config.saturated)
-    if config.blur_sigma_px > 0:
-        new = cv2.GaussianBlur(new, (0, 0), config.blur_sigma_px)
-        old = cv2.GaussianBlur(old, (0, 0), config.blur_sigma_px)
-    A = fit_colour_map(old, new, comparable, config.fit_rounds)
-    mapped = old.reshape(-1, 3) @ A[:, :3].T + A[:, 3]
-    residual = np.linalg.norm(new.reshape(-1, 3) - mapped, axis=1).reshape(new.shape[:2]).astype(np.float32)
+    blurred = [(cv2.GaussianBlur(new, (0, 0), sigma), cv2.GaussianBlur(old, (0, 0), sigma)) if sigma > 0
+               else (new, old) for sigma in (config.blur_sigma_px, config.seed_sigma_px)]
+    A = fit_colour_map(blurred[0][1], blurred[0][0], comparable, config.fit_rounds)
+
+    def residual_of(photo: np.ndarray, render: np.ndarray) -> np.ndarray:
+        mapped = render.reshape(-1, 3) @ A[:, :3].T + A[:, 3]
+        return np.linalg.norm(photo.reshape(-1, 3) - mapped, axis=1).reshape(photo.shape[:2]).astype(np.float32)
+
+    residual, coarse = residual_of(*blurred[0]), residual_of(*blurred[1])
     thr = robust_threshold(residual[comparable], config.k_mad, config.colour_floor)
-    strong = comparable & (residual > thr)
+    strong = comparable & (coarse > robust_threshold(coarse[comparable], config.k_mad, config.colour_floor))
     weak = comparable & (residual > config.weak_ratio * thr)
     depth_changed = None
     if new_depth is not None:
