@@ -88,6 +88,8 @@ class Registration:
             old_cameras_moved: max |change| of the old cameras' quaternion and translation in
             COLMAP's model after registration (rounding only, at most 1e-12: checked).
         points: (P, 3) float32 3D points seen by the new frames (capture frame).
+        sources: per registered frame, what it was made from (the video frame index or the
+            photo's file name; filled by register_source, empty otherwise).
         observed: per registered frame, (uv (K, 2) its keypoints in pixels, corner origin; xyz
             (K, 3) float64 the 3D points they see): the sparse depth the new views agree on.
     """
@@ -104,6 +106,7 @@ class Registration:
     old_cameras_moved: float
     points: np.ndarray
     observed: list = field(default_factory=list)
+    sources: list = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -448,5 +451,8 @@ def register_source(project_root: Path | str, source: Path | str, work_dir: Path
     info = capture.probe(source, capture_config)
     cap = capture.extract_keyframes(info, Path(work_dir) / "frames", capture_config,
                                     (lambda d, t, m: progress(f"capture:{m}", d, t)) if progress else None)
-    return register_capture(scene.image_paths, scene.intrinsics, scene.c2w, cap.frames,
-                            Path(work_dir) / "register", config, progress)
+    reg = register_capture(scene.image_paths, scene.intrinsics, scene.c2w, cap.frames,
+                           Path(work_dir) / "register", config, progress)
+    source_of = {p.name: src for p, src in zip(cap.frames, cap.source_indices)}
+    reg.sources = [source_of[n] for n in reg.names]
+    return reg

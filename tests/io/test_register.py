@@ -130,9 +130,30 @@ def test_real_capture_registers_against_the_reference_cameras(tmp_path: Path) ->
     print(f"beer: {reg.registered}/{len(new)}, rotation median {np.median(rot):.3f} deg, centre "
           f"median {np.median(centre) / extent:.3%} of the extent; off by > 1 deg: "
           f"{[n for n, a in zip(reg.names, rot) if a > 1]}")
-    # measured: median 0.13 deg, 0.24-0.26 % of the extent; 0053 is off (179 deg), in one run of
-    # two 0035 too (36 deg; multi-threaded RANSAC is not deterministic):
+    # measured: median 0.13-0.14 deg, 0.24-0.28 % of the extent; 0053 is off (179 deg), in some runs
+    # 0035 too (36 deg; multi-threaded RANSAC is not deterministic):
     # the reference model itself folds there (0034 -> 0035 turns 170 deg, 0052 -> 0053 167 deg,
     # its other neighbours ~10 deg), and a new frame follows the fixed old frames it matches
     assert np.median(rot) < 0.3 and np.median(centre) < 0.005 * extent
     assert (rot < 1.0).mean() >= 0.9
+
+
+def test_video_of_a_second_walk_registers(room) -> None:
+    # the new capture as a video (mp4v, 40 frames): keyframes by io/capture, then registration
+    import cv2
+    from cloudstudio.io.synthetic import camera_path, default_intrinsics, render_views, room_from_gt
+    base, files, proj = room
+    scene_room = room_from_gt(files.gt)
+    c2w = camera_path(scene_room, 40, "walk", seed=5)
+    views = render_views(scene_room, c2w, default_intrinsics(160, 120))
+    video = base / "walk2.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (160, 120))
+    for im in views.rgb:
+        writer.write(np.ascontiguousarray(im[..., ::-1]))
+    writer.release()
+    reg = register_source(proj, video, base / "work-video")
+    assert reg.registered == reg.total >= 20 and len(reg.sources) == reg.registered
+    rot = rotation_error_deg(reg.c2w[:, :3, :3], c2w[reg.sources, :3, :3])
+    print(f"video: {reg.registered} keyframes of 40 frames placed, rotation error median "
+          f"{np.median(rot):.3f} max {rot.max():.3f} deg")
+    assert np.median(rot) < 0.2 and rot.max() < 0.5
