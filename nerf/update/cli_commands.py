@@ -22,6 +22,8 @@ def add_parsers(sub) -> None:
                    help="register and compare only; write nothing to the project (required for now)")
     p.add_argument("--json", help="also write the summary (per-view figures included) to this JSON file")
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
+    p.add_argument("--masks", help="write each new view's change mask (white = changed) as FRAME.png "
+                   "into this new folder, outside the project")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_update)
@@ -37,6 +39,7 @@ def cmd_update(args: argparse.Namespace) -> int:
                          "Add --dry-run to place the new frames and see how much changed.")
     project = Path(args.project)
     out = check_output_file(Path(args.json), args.force, project) if args.json else None
+    masks = _check_masks_folder(Path(args.masks), project) if args.masks else None
     from cloudstudio.nerf.update.survey import survey_update
     bars = StageBars(not args.quiet)
     try:
@@ -49,4 +52,33 @@ def cmd_update(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out, survey.summary())
         print(f"Wrote {out}")
+    if masks is not None:
+        _write_masks(masks, survey)
+        print(f"Wrote {len(survey.changes)} change masks to {masks}")
     return 0
+
+
+def _check_masks_folder(folder: Path, project: Path) -> Path:
+    """The --masks folder, refused (InputError) when it is not new or empty, or lies in the project."""
+    import os
+
+    from cloudstudio.io.errors import InputError
+    real, proj = Path(os.path.realpath(folder)), Path(os.path.realpath(project))
+    if real == proj or proj in real.parents:
+        raise InputError(f"The masks folder '{folder}' is inside the project; a dry run writes "
+                         "nothing there.", "Choose a folder outside the project.")
+    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+        raise InputError(f"The masks folder '{folder}' already exists and is not empty.",
+                         "Choose a new folder.")
+    return folder
+
+
+def _write_masks(folder: Path, survey) -> None:
+    import cv2
+    import numpy as np
+
+    from cloudstudio.io.atomic import atomic_dir
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_dir(folder, replace=folder.exists()) as tmp:
+        for name, change in zip(survey.registration.names, survey.changes):
+            cv2.imwrite(str(Path(tmp) / f"{Path(name).stem}.png"), change.mask.astype(np.uint8) * 255)

@@ -39,13 +39,23 @@ def test_dry_run_reports_and_changes_nothing(trained, capsys) -> None:
     new = new_capture(base / "walk2", files.gt, n=6, seed=5, edit=Remove(7), gain=(1.1, 1.0, 0.92))
     before = _tree_digest(proj)
     out = base / "survey.json"
-    assert main(["update", str(proj), str(new.folder), "--dry-run", "--json", str(out), "-q"]) == 0
+    masks = base / "masks"
+    assert main(["update", str(proj), str(new.folder), "--dry-run", "--json", str(out), "--masks",
+                 str(masks), "-q"]) == 0
     text = capsys.readouterr().out
     assert "New frames placed:   6 of 6" in text and "Dry run: the project was not changed." in text
     s = json.loads(out.read_text())
     assert s["registered"] == 6 and s["old_cameras_moved"] == 0.0 and len(s["views"]) == 6
     assert s["old_cameras_colmap_rounding"] <= 1e-12 and s["reprojection_error_px_max"] < 1.0
     assert 0.0 <= s["changed_fraction"] <= 1.0 and np.isfinite(s["changed_fraction"])
+    assert _tree_digest(proj) == before
+    import cv2
+    written = sorted(masks.glob("*.png"))
+    assert [p.stem for p in written] == [Path(v["frame"]).stem for v in s["views"]]
+    assert cv2.imread(str(written[0]), cv2.IMREAD_UNCHANGED).shape == (120, 160)
+    # a masks folder inside the project is refused before any work
+    assert main(["update", str(proj), str(new.folder), "--dry-run", "--masks", str(proj / "m"), "-q"]) == 2
+    assert "inside the project" in capsys.readouterr().err
     assert _tree_digest(proj) == before
 
 
