@@ -86,7 +86,9 @@ def survey_update(project: Path | str, source: Path | str, register_config=None,
                   device: str = "auto", progress: StageProgress | None = None,
                   cancel: threading.Event | None = None) -> UpdateSurvey | None:
     """Register ``source`` (a video or photo folder) into ``project`` and compare it with the
-    project's field; None when ``cancel`` was set. Reads the project only.
+    project's field; None when ``cancel`` was set (checked after the registration and between
+    the views' renders; raising from ``progress`` stops the registration too). Reads the project
+    only.
 
     Raises:
         InputError: the capture cannot be read or does not fit the room; ProjectError: no cameras
@@ -105,6 +107,8 @@ def survey_update(project: Path | str, source: Path | str, register_config=None,
         t0 = time.perf_counter()
         reg = register_source(project, source, Path(work), config=register_config, progress=progress)
         seconds["register"] = time.perf_counter() - t0
+        if cancel is not None and cancel.is_set():  # registration itself stops only when
+            return None                             # ``progress`` raises, as in ingest
         t0 = time.perf_counter()
         changes = change_masks(tm, reg, change_config,
                                progress=(lambda d, t: progress("compare", d, t)) if progress else None,
