@@ -22,7 +22,7 @@ old intrinsics are held fixed; only the new cameras are estimated. pycolmap does
    matches to the old points, RANSAC, pose refinement), triangulation of the new tracks, and
    local / global bundle adjustment in which the old frames are constant.
 
-Nothing here is written by hand but the bookkeeping, because pycolmap 4 offers all of it (the
+The pycolmap steps live in ``io/register_colmap.py``. Nothing is written by hand but the bookkeeping, because pycolmap 4 offers all of it (the
 ``incremental_mapping(..., input_path)`` continuation is the COLMAP ``mapper --input_path``
 with ``Mapper.fix_existing_frames``). What is checked here rather than trusted: after mapping,
 every old camera's ``cam_from_world`` must equal the one given up to rounding (``_check_frozen``:
@@ -41,7 +41,6 @@ Thread affinity: :func:`register_capture` blocks its calling thread (the CLI's o
 from __future__ import annotations
 
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,12 +48,13 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cloudstudio.io.cameras import Intrinsics, c2w_to_colmap_matrix, intrinsics_to_colmap
+from cloudstudio.io.cameras import Intrinsics
 from cloudstudio.io.errors import InputError
+from cloudstudio.io.register_colmap import (extract, link_images, match, old_reconstruction,
+                                            pairs_to_match, pipeline_options)
 
 StageProgress = Callable[[str, int, int], None]
 _log = logging.getLogger(__name__)
-_OLD, _NEW = "old", "new"
 
 
 @dataclass
@@ -139,122 +139,6 @@ def new_intrinsics(old: Sequence[Intrinsics], width: int, height: int) -> Intrin
                      f"project's cameras ({', '.join(f'{w}x{h}' for w, h in sizes)}).",
                      "Film the update with the same camera and orientation (same aspect ratio) "
                      "as the first capture.")
-
-
-def _link_images(root: Path, old_frames: Sequence[Path], new_frames: Sequence[Path]) -> list[str]:
-    """Symlinks root/old/<name>, root/new/<name>; -> COLMAP image names, old then new."""
-    names = []
-    for sub, frames in ((_OLD, old_frames), (_NEW, new_frames)):
-        (root / sub).mkdir(parents=True)
-        for p in frames:
-            os.symlink(Path(p).resolve(), root / sub / Path(p).name)
-            names.append(f"{sub}/{Path(p).name}")
-    return names
-
-
-def _first_octave(config: RegisterConfig, intr: Intrinsics) -> int:
-    if config.sift_first_octave is not None:
-        return config.sift_first_octave
-    return -1 if min(max(intr.width, intr.height), config.max_image_side) <= 800 else 0
-
-
-def _extract(db: Path, image_root: Path, names: Sequence[str], intrinsics: Sequence[Intrinsics],
-             config: RegisterConfig, progress: StageProgress | None, batch: int = 8) -> None:
-    """SIFT of every image into db; one COLMAP camera per distinct Intrinsics, ours, shared by old
-    and new frames alike (camera ids are looked up by the intrinsics, not by the frame)."""
-    import pycolmap
-    eo = pycolmap.FeatureExtractionOptions()
-    eo.max_image_size = config.max_image_side
-    eo.num_threads = config.num_threads
-    eo.sift.max_num_features = config.max_features
-    eo.sift.first_octave = _first_octave(config, intrinsics[0])
-    camera_ids: dict[Intrinsics, int] = {}
-    start = 0
-    while start < len(names):
-        stop = start + 1
-        while stop < len(names) and stop - start < batch and intrinsics[stop] == intrinsics[start]:
-            stop += 1
-        intr = intrinsics[start]
-        model, params = intrinsics_to_colmap(intr)
-        ro = pycolmap.ImageReaderOptions()
-        ro.camera_model = model
-        ro.camera_params = ",".join(repr(float(p)) for p in params)  # repr: exact round trip
-        ro.existing_camera_id = camera_ids.get(intr, -1)
-        pycolmap.extract_features(db, image_root, image_names=list(names[start:stop]),
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
-                                  extraction_options=eo, device=pycolmap.Device.cpu)
-        if intr not in camera_ids:
-            with pycolmap.Database.open(db) as database:
-                camera_ids[intr] = database.read_image_with_name(names[start]).camera_id
-        start = stop
-        if progress:
-            progress("features", stop, len(names))
-
-
-def pairs_to_match(n_old: int, n_new: int, config: RegisterConfig) -> list[tuple[int, int]]:
-    """Index pairs (old frames 0..n_old-1, new frames n_old..): old x old neighbours, new x new
-    neighbours, new x (evenly spaced) old. Known answer: n_old=3, n_new=2, overlaps 1 ->
-    (0,1) (1,2) (3,4) then every new with every old: (0,3) (1,3) (2,3) (0,4) (1,4) (2,4)."""
-    pairs = [(i, j) for i in range(n_old) for j in range(i + 1, min(n_old, i + config.old_overlap + 1))]
-    pairs += [(n_old + i, n_old + j) for i in range(n_new)
-              for j in range(i + 1, min(n_new, i + config.new_overlap + 1))]
-    per_new = max(1, min(n_old, config.max_new_old_pairs // max(1, n_new)))
-    olds = sorted({int(k) for k in np.linspace(0, n_old - 1, per_new).round()})
-    pairs += [(o, n_old + j) for j in range(n_new) for o in olds]
-    return pairs
-
-
-def _match(db: Path, names: Sequence[str], pairs: list[tuple[int, int]], config: RegisterConfig,
-           progress: StageProgress | None, chunk: int = 200) -> None:
-    import pycolmap
-    mo = pycolmap.FeatureMatchingOptions()
-    mo.num_threads = config.num_threads
-    list_path = db.with_name("pairs.txt")
-    for start in range(0, len(pairs), chunk):
-        part = pairs[start:start + chunk]
-        list_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in part))
-        po = pycolmap.ImportedPairingOptions()
-        po.match_list_path = str(list_path)
-        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
-        if progress:
-            progress("matching", min(start + chunk, len(pairs)), len(pairs))
-
-
-def _old_reconstruction(db: Path, old_names: Sequence[str], old_c2w: np.ndarray):
-    """The old cameras at their exact poses under the database's ids, no points.
-    -> (reconstruction, {image_id: old index})."""
-    import pycolmap
-    index = {n: k for k, n in enumerate(old_names)}
-    rec = pycolmap.Reconstruction()
-    ids: dict[int, int] = {}
-    with pycolmap.Database.open(db) as database:
-        cameras = {c.camera_id: c for c in database.read_all_cameras()}
-        images = database.read_all_images()
-    for im in images:
-        if im.name not in index:
-            continue
-        if im.camera_id not in rec.cameras:
-            rec.add_camera_with_trivial_rig(cameras[im.camera_id])
-        k = index[im.name]
-        image = pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(c2w_to_colmap_matrix(old_c2w[k])))
-        ids[im.image_id] = k
-    return rec, ids
-
-
-def _options(config: RegisterConfig):
-    import pycolmap
-    op = pycolmap.IncrementalPipelineOptions()
-    op.num_threads = config.num_threads
-    op.random_seed = op.mapper.random_seed = op.triangulation.random_seed = config.seed
-    op.fix_existing_frames = True      # the old cameras are constant in every bundle adjustment
-    op.ba_refine_focal_length = op.ba_refine_principal_point = op.ba_refine_extra_params = False
-    op.ba_refine_sensor_from_rig = False
-    op.mapper.abs_pose_refine_focal_length = op.mapper.abs_pose_refine_extra_params = False
-    op.mapper.abs_pose_min_num_inliers = config.abs_pose_min_inliers
-    op.multiple_models = False         # a second model of the new frames alone is not wanted
-    op.triangulation.ignore_two_view_tracks = False
-    return op
 
 
 def _poses(rec, ids: dict[int, int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -365,23 +249,23 @@ def register_capture(old_frames: Sequence[Path], old_intrinsics: Sequence[Intrin
     work_dir.mkdir(parents=True, exist_ok=True)
     if any(work_dir.iterdir()):
         raise ValueError(f"work_dir {work_dir} is not empty")
-    names = _link_images(work_dir / "images", old_frames, new_frames)
+    names = link_images(work_dir / "images", old_frames, new_frames)
     old_names, new_names = names[:len(old_frames)], names[len(old_frames):]
     db = work_dir / "database.db"
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    _extract(db, work_dir / "images", names, list(old_intrinsics) + new_intr, config, progress)
+    extract(db, work_dir / "images", names, list(old_intrinsics) + new_intr, config, progress)
     seconds["features"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    _match(db, names, pairs_to_match(len(old_frames), len(new_frames), config), config, progress)
+    match(db, names, pairs_to_match(len(old_frames), len(new_frames), config), config, progress)
     seconds["matching"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rec, ids = _old_reconstruction(db, old_names, old_c2w)
+    rec, ids = old_reconstruction(db, old_names, old_c2w)
     before = _poses(rec, ids)
     old_dir = work_dir / "old_model"
     old_dir.mkdir()
     rec = pycolmap.triangulate_points(rec, db, work_dir / "images", old_dir, clear_points=True,
-                                      options=_options(config), refine_intrinsics=False)
+                                      options=pipeline_options(config), refine_intrinsics=False)
     _check_frozen(before, rec)
     seconds["old_points"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -394,7 +278,7 @@ def register_capture(old_frames: Sequence[Path], old_intrinsics: Sequence[Intrin
 
     out_dir = work_dir / "models"
     out_dir.mkdir()
-    recs = pycolmap.incremental_mapping(db, work_dir / "images", out_dir, options=_options(config),
+    recs = pycolmap.incremental_mapping(db, work_dir / "images", out_dir, options=pipeline_options(config),
                                         input_path=old_dir, next_image_callback=next_image)
     seconds["registering"] = time.perf_counter() - t0
     # the model that holds the old cameras (with multiple_models off there is one at most)

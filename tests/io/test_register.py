@@ -12,7 +12,8 @@ import pytest
 
 from cloudstudio.io.cameras import rotation_error_deg
 from cloudstudio.io.errors import InputError
-from cloudstudio.io.register import RegisterConfig, new_intrinsics, pairs_to_match, register_source
+from cloudstudio.io.register import RegisterConfig, new_intrinsics, register_source
+from cloudstudio.io.register_colmap import pairs_to_match
 from cloudstudio.io.scenefile import load_scene
 
 from helpers.update_rooms import new_capture, old_project
