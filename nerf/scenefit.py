@@ -20,8 +20,16 @@ Rules (heuristics, each switchable by setting the value instead of "auto"):
   of its pixel luminance to the SfM point colour's luminance at the points it sees (a coarse z-test
   drops occluded points); on when the std of log gains over images exceeds 0.03 (3 %).
 * pose_refinement "auto": off for exact poses (a cloudstudio synthetic scene: gt.json beside
-  transforms.json) or an SfM mean reprojection error below 0.5 px; on otherwise (unknown poses
-  keep nerfacto's default).
+  transforms.json), for unknown pose accuracy, and for an SfM mean reprojection error below
+  ``GOOD_REPROJECTION_PX`` (1 px) in the pixels trained on (the error times the image scale); on
+  from 1 px. Why off by default: with cpu-fast's 1024 rays a step each camera gets a handful of
+  rays, so Adam moves its correction by about the learning rate per step in a noisy direction and
+  the cameras random-walk (room_video, 600 steps: median 0.57 degrees, 7 px at its focal length)
+  far beyond what a sub-pixel SfM leaves to fix. Measured at 600 steps, held-out PSNR refinement
+  on -> off (`cloudstudio bench nerf --scene S --max-steps 600 --set fit.pose_refinement=on|off`;
+  bench/results/real-rooms/): real_estate_room 22.20 -> 25.95 dB (training views 1.26 -> 0.04 px
+  off their photos), indoor_hall 18.47 -> 19.55 dB (up to 12 px -> 0.25 px); the other rooms and
+  cup in the same folder.
 All arrays are in the model frame (see nerf/data.py); thread affinity: any (pure functions).
 """
 
@@ -230,8 +238,9 @@ def _poses_uncertain(data, reasons: dict[str, str]) -> bool:
         return False
     err = data.reprojection_error_px
     if err is None or not math.isfinite(err):
-        reasons["pose_refinement"] = "on: pose accuracy unknown (nerfacto's default)"
-        return True
+        reasons["pose_refinement"] = ("off: pose accuracy unknown; at a CPU budget refinement's own noise "
+                                      "outweighs what it fixes (set fit.pose_refinement=on to refine)")
+        return False
     scale = float(getattr(data, "image_scale", 1.0))
     at_train = err * scale  # the error in the pixels the field is trained on
     on = at_train >= GOOD_REPROJECTION_PX

@@ -40,7 +40,7 @@ def _args(tmp_path, *extra, **kw) -> argparse.Namespace:
 def test_bench_nerf_tiny_scene(tmp_path) -> None:
     from cloudstudio.nerf.config import preset
 
-    args = _args(tmp_path)
+    args = _args(tmp_path, "--set", "near_plane=0.04")
     assert args.func is bench_nerf.main
     # 10 views of 48x36, every 5th held out: views 0 and 5 are the test set
     rc = bench_nerf.main(args, scene_overrides={"n_views": 10, "width": 48, "height": 36}, eval_rays=512)
@@ -67,7 +67,11 @@ def test_bench_nerf_tiny_scene(tmp_path) -> None:
     assert isinstance(doc["peak_rss_mb"], float) and doc["peak_rss_mb"] > 50
     want = dataclasses.asdict(preset("cpu-fast"))
     want["steps_per_eval_batch"] = 0  # the bench evaluates the curve itself
-    assert doc["preset_config"] == json.loads(json.dumps(want))
+    want["near_plane"] = 0.04  # --set
+    assert doc["preset_config"] == json.loads(json.dumps(want)) and doc["overrides"] == ["near_plane=0.04"]
+    assert doc["scene_fit"]["bounds"] == "contract" and "pose_refinement" in doc["scene_fit"]["reasons"]
+    align = doc["train_view_alignment"]  # the first three training views against their photos
+    assert len(align["psnr"]) == len(align["shift_px"]) == 3 and align["max_shift_px"] >= 0
     assert len(doc["nerf_source_sha256"]) == 12 and doc["eval_rays"] == 512 and "render_ms" not in doc
     assert "vs" not in doc and "nerfstudio" not in doc
     # a synthetic scene scores its rendered depth against the ground truth too

@@ -106,7 +106,7 @@ def test_exposure_gain_is_measured_per_image_and_switches_the_appearance_embeddi
 
 
 @pytest.mark.parametrize("exact,err,expected", [(True, None, False), (False, 0.3, False), (False, 1.2, True),
-                                                (False, None, True)])
+                                                (False, None, False)])
 def test_pose_refinement_follows_pose_quality(exact, err, expected) -> None:
     rng = np.random.default_rng(0)
     centres, targets, pts = _room(rng)
