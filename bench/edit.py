@@ -47,6 +47,14 @@ def add_parser(bsub) -> None:
     b.add_argument("--max-steps", type=int, default=None, help="training steps at most (a quick check)")
     b.add_argument("--reopt-steps", type=int, default=None, help="re-optimisation steps (default ReoptConfig's)")
     b.add_argument("--reopt-seconds", type=float, default=None, help="re-optimisation time budget")
+    b.add_argument("--lr", type=float, default=None, help="re-optimisation learning rate (default ReoptConfig's)")
+    b.add_argument("--changed-fraction", type=float, default=None,
+                   help="share of each batch drawn from the changed pixels (default ReoptConfig's)")
+    b.add_argument("--reopt", action="append", default=[], metavar="FIELD=VALUE",
+                   help="set a nerf.edit.reoptimise.ReoptConfig field (repeatable), e.g. depth_mult=0")
+    b.add_argument("--warm-adam", action="store_true",
+                   help="re-optimise with the training's optimiser (its moments and schedule) instead of a "
+                        "fresh Adam at --lr (the product's choice)")
     b.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
     b.add_argument("--test-views", type=int, default=4, help="score on at most this many test views")
     b.add_argument("--no-sweep", action="store_true", help="no budget sweep")
@@ -128,6 +136,7 @@ def _pooled(pairs) -> float | None:
 
 def main(args) -> int:
     import copy
+    import dataclasses
     import resource
 
     import numpy as np
@@ -166,7 +175,12 @@ def main(args) -> int:
     labels = PanopticScene.load(scene_dir)
     seg = match_segment(labels, obj["aabb"])
     intr, cases = _test_cases(scene_dir, obj["id"], args.test_views)
-    tm = TrainedModel.load(scene_dir / "model", "cpu", plan=None)
+    from cloudstudio.nerf import checkpoint as ckpt
+    from cloudstudio.nerf.edit.reoptimise import warm_optimizers
+
+    state = ckpt.load_checkpoint(scene_dir / "model")
+    tm = TrainedModel.from_state(state, torch.device("cpu"), str(scene_dir / "model"))
+    optimizers = warm_optimizers(tm.model, state) if args.warm_adam else None
     base = copy.deepcopy(tm.model.state_dict())
     sc = load_project_scene(scene_dir)
     data = RayDataset(sc, sc.train_indices, tm.to_model)
@@ -174,6 +188,13 @@ def main(args) -> int:
     reopt = ReoptConfig()
     reopt.max_steps = args.reopt_steps or reopt.max_steps
     reopt.max_seconds = args.reopt_seconds or reopt.max_seconds
+    reopt.lr = args.lr or reopt.lr
+    reopt.changed_fraction = args.changed_fraction or reopt.changed_fraction
+    for item in args.reopt:
+        key, _, value = item.partition("=")
+        if not hasattr(reopt, key) or key.startswith("_"):
+            raise SystemExit(f"--reopt {item}: ReoptConfig has no field {key!r}")
+        setattr(reopt, key, type(getattr(reopt, key) or 0.0)(value))
     sweep, budgets = [], [s for s in SWEEP_STEPS if s < reopt.max_steps] if not args.no_sweep else []
     t0 = time.perf_counter()
     paused = [0.0]
@@ -186,7 +207,8 @@ def main(args) -> int:
                           "seconds": round(tp - t0 - paused[0], 1)})
             paused[0] += time.perf_counter() - tp
 
-    report, _targets = delete_from_field(tm.model, data, delete_region(labels, seg), reopt, tm.step, on_progress)
+    report, _targets = delete_from_field(tm.model, data, delete_region(labels, seg), reopt, tm.step, on_progress,
+                                         optimizers=optimizers)
     seconds = time.perf_counter() - t0 - paused[0]
     after = _score(tm, intr, cases)
     sweep.append({"reopt_steps": report.reopt.steps, "psnr_inside": _pooled(after["inside"]),
@@ -201,7 +223,9 @@ def main(args) -> int:
            "drift_outside_db": None if out_b is None or out_a is None else round(out_b - out_a, 3),
            "silhouette_iou": None, "seconds": round(seconds, 1),
            "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
-           "train": train, "apply": report.to_dict(), "sweep": sweep, "test_views": len(cases)}
+           "train": train, "apply": report.to_dict(), "reopt": dataclasses.asdict(reopt),
+           "optimiser": "fresh adam" if optimizers is None else "training's (warm)", "sweep": sweep,
+           "test_views": len(cases)}
     load = Path("/proc/loadavg")
     rec["loadavg"] = load.read_text().split()[:3] if load.is_file() else []
     print(json.dumps({k: v for k, v in rec.items() if k not in ("train", "apply", "sweep")}, indent=1))

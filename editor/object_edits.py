@@ -258,7 +258,7 @@ def delete_object(project: Path | str, seg_id: int, cfg=None, device: str = "cpu
                              "Only objects can be deleted; see `cloudstudio objects`.")
         state, tm, data = _load_field(root, device)
         region = delete_region(scene, seg_id)
-        with proj.stage("edit") as rec:
+        with proj.stage("edit") as rec:  # a fresh Adam: it drifts less (nerf/edit/reoptimise.py)
             report, _targets = delete_from_field(tm.model, data, region, cfg or ReoptConfig(), tm.step, progress,
                                                  cancel)
             if report.reopt.reason == "cancelled":

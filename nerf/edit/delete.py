@@ -102,9 +102,11 @@ def empty_points(region: DeleteRegion, data, n: int = 200_000, seed: int = 0) ->
 
 def delete_from_field(model, data, region: DeleteRegion, cfg: ReoptConfig = ReoptConfig(),
                       start_step: int = 0, progress: Callable[[str, float, float], None] | None = None,
-                      cancel: threading.Event | None = None) -> tuple[DeleteReport, list[ViewTargets]]:
-    """Targets, then the re-optimisation of ``model`` (in place). ``progress(stage, done, total)``
-    with stage "targets" (views) and "reoptimise" (steps)."""
+                      cancel: threading.Event | None = None, optimizers=None
+                      ) -> tuple[DeleteReport, list[ViewTargets]]:
+    """Targets, then the re-optimisation of ``model`` (in place; ``optimizers``: the training's,
+    nerf.edit.reoptimise.warm_optimizers). ``progress(stage, done, total)`` with stage "targets"
+    (views) and "reoptimise" (steps)."""
     t0 = time.perf_counter()
     cams = capture_cameras(data)
     images = [data.image(k) for k in range(len(data))]
@@ -114,7 +116,7 @@ def delete_from_field(model, data, region: DeleteRegion, cfg: ReoptConfig = Reop
     changed = changed_pixels(targets, data)
     on_step = None if progress is None else (lambda p: progress("reoptimise", p.step, p.max_steps))
     result = reoptimise(model, data, changed, empty_points(region, data, seed=cfg.seed), cfg, on_step, cancel,
-                        start_step)
+                        start_step, optimizers)
     count = lambda attr, code: int(sum(((getattr(t, attr) == code) & t.mask).sum() for t in targets))  # noqa: E731
     report = DeleteReport(len(targets), len(changed), count("depth_source", DEPTH_SURFACE),
                           count("depth_source", DEPTH_PLANE), count("colour_source", COLOUR_REPROJECTED),

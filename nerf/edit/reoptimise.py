@@ -11,12 +11,20 @@ what was captured), and minimises
     mse(rgb, target) over both parts
   + depth_mult * DS-NeRF depth loss (nerf.losses.ds_nerf_depth_loss, every level) on changed rays
     with a depth target, + expected_depth_mult * |expected depth - target| / target there
+  + anchor_depth_mult * |expected depth - the field's own before the edit| / it on replay rays
+    (a frozen copy renders it: the geometry the edit did not touch stays where it was)
   + nerfacto's interlevel and distortion terms (the proposal samplers follow the new geometry)
   + empty_mult * mean log(1 + density) of the field and of the proposal networks at those of
     ``empty_batch`` drawn ``empty`` points whose density is above ``empty_threshold`` (air is
     left alone: its cells share hash entries with the rest of the room).
 
-Only field and proposal parameters move (Adam, ``lr``); camera refinement stays as trained. The
+Only field and proposal parameters move; camera refinement stays as trained. The optimiser is a
+fresh Adam at ``lr``, or (``optimizers``) the training's own with the checkpoint's moments and
+schedule (``warm_optimizers``). The fresh one at 3e-3 drifts less: on `cloudstudio bench edit
+--scene room-living-1 --size 160 120 --max-steps 300 --reopt-steps 60 --test-views 3` the drift
+outside the edit was 1.54 dB with it and 3.80 dB with the warm one (whose lr is still ~1e-2 there);
+fresh at 1e-3 1.80 dB; without the depth terms 3.7 dB (floaters). One-off runs on a loaded machine,
+not kept as results. The
 run stops at ``max_steps``, after ``max_seconds`` or when ``cancel`` is set; the model is changed
 in place (the caller keeps the state it started from: nerf.edit never writes over a checkpoint).
 
@@ -62,14 +70,15 @@ class ReoptConfig:
     max_steps: int = 400
     max_seconds: float = 90.0
     batch_rays: int | None = None  # None: the model's train_num_rays_per_batch
-    changed_fraction: float = 0.5
-    lr: float = 3e-3
+    changed_fraction: float = 0.2
+    lr: float = 3e-3  # only without the training's optimisers (see the module docstring)
     depth_mult: float = 1e-2  # depth-nerfacto's DS-NeRF weight (nerf/config.py DEPTH_NERFACTO_LOSS_MULT)
     depth_sigma: float | None = None  # None: the model's losses.depth_sigma
     expected_depth_mult: float = 0.1
     empty_mult: float = 0.1
     empty_batch: int = 4096
     empty_threshold: float = 1.0  # model-unit density below which a point counts as empty already
+    anchor_depth_mult: float = 0.1  # replay rays: |expected depth - the field's before the edit| / it
     seed: int = 0
 
 
@@ -102,7 +111,7 @@ def _unchanged_sampler(num_pixels: int, changed):
 
 
 def _step_loss(model, data, changed: ChangedPixels, empty: torch.Tensor | None, cfg: ReoptConfig,
-               n_changed: int, n_replay: int, draw_replay, gen, sample_gen, device):
+               n_changed: int, n_replay: int, draw_replay, gen, sample_gen, device, frozen=None):
     import torch
 
     from cloudstudio.nerf.losses import ds_nerf_depth_loss
@@ -124,6 +133,15 @@ def _step_loss(model, data, changed: ChangedPixels, empty: torch.Tensor | None, 
         loss = loss + cfg.depth_mult * torch.stack(levels).mean()
         rel = (out.expected_depth[has] - depth[has]).abs() / depth[has]
         loss = loss + cfg.expected_depth_mult * rel.mean()
+    if frozen is not None and n_replay:
+        from cloudstudio.nerf.model import render_in_chunks
+
+        replay = rays[n_changed:]
+        anchor = render_in_chunks(frozen, type(replay)(replay.origins, replay.directions, replay.nears,
+                                                       replay.fars, None)).expected_depth
+        ok = anchor > 0
+        rel = (out.expected_depth[n_changed:][ok] - anchor[ok]).abs() / anchor[ok]
+        loss = loss + cfg.anchor_depth_mult * rel.mean()
     if empty is not None and len(empty):
         pts = empty[torch.randint(0, len(empty), (cfg.empty_batch,), generator=gen)].to(device)
         dens = [model.field.density(pts)[0]] + [net(pts) for net in model.proposal_networks]
@@ -134,9 +152,37 @@ def _step_loss(model, data, changed: ChangedPixels, empty: torch.Tensor | None, 
     return loss
 
 
+def warm_optimizers(model, state: dict):
+    """The training's optimisers of ``model`` (nerf.optim.build_optimizers over its param groups,
+    the TrainConfig in ``state["config_json"]``) with ``state``'s moments and schedules loaded;
+    None when the state file holds none (or they do not fit this model)."""
+    if not isinstance(state.get("optimizers"), dict) or not isinstance(state.get("schedulers"), dict):
+        return None
+    from cloudstudio.nerf.optim import build_optimizers
+    from cloudstudio.nerf.trainer import TrainConfig
+
+    cfg = TrainConfig.from_json(state["config_json"])
+    groups = {k: v for k, v in model.param_groups().items() if k in ("fields", "proposal_networks")}
+    opts = build_optimizers(groups, cfg.model.optim)
+    try:
+        for name, (opt, sched) in opts.items():
+            opt.load_state_dict(state["optimizers"][name])
+            sched.load_state_dict(state["schedulers"][name])
+    except (KeyError, ValueError, RuntimeError):
+        return None
+    return opts
+
+
+def optimizer_state(optimizers) -> dict:
+    """{"optimizers": {...}, "schedulers": {...}} of ``warm_optimizers``' result (to save with an
+    edited field, so the next edit continues from it)."""
+    return {"optimizers": {k: o.state_dict() for k, (o, _s) in optimizers.items()},
+            "schedulers": {k: s.state_dict() for k, (_o, s) in optimizers.items()}}
+
+
 def reoptimise(model, data, changed: ChangedPixels, empty: torch.Tensor | None = None,
                cfg: ReoptConfig = ReoptConfig(), progress: Callable[[ReoptProgress], None] | None = None,
-               cancel: threading.Event | None = None, start_step: int = 0) -> ReoptResult:
+               cancel: threading.Event | None = None, start_step: int = 0, optimizers=None) -> ReoptResult:
     """Fine-tune ``model`` (a NerfactoModel, changed in place) on ``data`` (the RayDataset it was
     trained on) towards ``changed`` while emptying ``empty`` (Q, 3) model-frame points; see the
     module docstring. ``start_step`` is the model's training step (the proposal schedule's
@@ -154,10 +200,20 @@ def reoptimise(model, data, changed: ChangedPixels, empty: torch.Tensor | None =
     n = cfg.batch_rays or model.cfg.train_num_rays_per_batch
     n_changed = round(n * cfg.changed_fraction) if len(changed) else 0
     draw_replay = _unchanged_sampler(data.num_pixels, changed.flat)
-    params = list(model.field.parameters()) + list(model.proposal_networks.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-15)
+    if optimizers is None:
+        params = list(model.field.parameters()) + list(model.proposal_networks.parameters())
+        steppers = [(torch.optim.Adam(params, lr=cfg.lr, eps=1e-15), None)]
+    else:
+        steppers = [optimizers[k] for k in ("fields", "proposal_networks") if k in optimizers]
     gen = torch.Generator().manual_seed(cfg.seed)
     sample_gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
+    frozen = None
+    if cfg.anchor_depth_mult > 0:  # the geometry before the edit anchors the replay rays
+        import copy
+
+        frozen = copy.deepcopy(model).eval()
+        for p in frozen.parameters():
+            p.requires_grad_(False)
     model.train()
     step, reason, last, recent = 0, "max_steps", None, []
     try:
@@ -172,11 +228,15 @@ def reoptimise(model, data, changed: ChangedPixels, empty: torch.Tensor | None =
             ts = time.perf_counter()
             model.before_step(start_step + step)
             loss = _step_loss(model, data, changed, empty, cfg, n_changed, n - n_changed, draw_replay, gen,
-                              sample_gen, device)
-            opt.zero_grad(set_to_none=True)
+                              sample_gen, device, frozen)
+            for opt, _sched in steppers:
+                opt.zero_grad(set_to_none=True)
             if bool(torch.isfinite(loss)):
                 loss.backward()
-                opt.step()
+                for opt, sched in steppers:
+                    opt.step()
+                    if sched is not None:
+                        sched.step()
                 last = float(loss.detach())
             model.after_step(start_step + step)
             step += 1

@@ -57,7 +57,9 @@ def _rgb(model, data, flat) -> torch.Tensor:
 
 def test_changed_pixels_move_to_their_targets_and_the_region_empties() -> None:
     data, changed, empty = _Views(), _changed(), _empty()
-    cfg = ReoptConfig(max_steps=25, empty_batch=512, lr=1e-2, empty_threshold=0.0)  # an untrained field: all faint
+    # an untrained field: all its density is faint, and its geometry no anchor
+    cfg = ReoptConfig(max_steps=25, empty_batch=512, lr=1e-2, empty_threshold=0.0, changed_fraction=0.5,
+                      anchor_depth_mult=0.0)
     kept, emptied = _model(), _model()  # the same start (seeded)
     err0 = (_rgb(emptied, data, changed.flat) - changed.rgb).abs().mean()
     reoptimise(kept, data, changed, None, cfg)
