@@ -11,11 +11,15 @@ The two differ by the ray's length per unit z, |(x_n, y_n, 1)| with x_n = (u + 0
 y_n = (v + 0.5 - cy) / fy: z = t / |(x_n, y_n, 1)| (the cosine between the ray and the optical
 axis). Intrinsics must be distortion-free here (rendered images are).
 
-Also here: turning normals towards the cameras, the default voxel of a point set and pose
-interpolation (slerp rotations). numpy/scipy only; any thread.
+Also here: turning normals towards the cameras, the default voxel of a point set, pose
+interpolation (slerp rotations) and the camera `cloudstudio render` draws (one of a scene's
+cameras, or a pose file's). numpy/scipy only; any thread.
 """
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 
@@ -158,3 +162,38 @@ def interpolate_poses(keys: np.ndarray, frames_per_segment: int, centres: str = 
     out[::n, :3, 3] = pts  # the keys themselves, bit for bit
     out[::n, :3, :3] = keys[:, :3, :3]
     return out
+
+
+# ------------------------------------------------------------------------- cameras to render
+def read_pose_file(path: Path | str, default: Intrinsics) -> tuple[Intrinsics, np.ndarray]:
+    """(intrinsics, c2w (4, 4) float64) from a JSON file ``{"c2w": 4x4 (capture frame, OpenCV
+    axes), "intrinsics": {width, height, fx, fy, cx, cy, ...}}``; without "intrinsics",
+    ``default``. InputError (naming the file) if it cannot be read or has the wrong shape."""
+    from cloudstudio.io.errors import InputError
+
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        c2w = np.asarray(doc["c2w"], np.float64).reshape(4, 4)
+        intr = Intrinsics.from_dict(doc["intrinsics"]) if "intrinsics" in doc else default
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"Cannot read the pose file '{path}' ({exc}).",
+                         'Give a JSON file like {"c2w": [[...4 numbers...] x4], "intrinsics": {...}}.') from exc
+    return intr, c2w
+
+
+def render_camera(scene, view: int | None = None,
+                  pose_file: Path | str | None = None) -> tuple[Intrinsics, np.ndarray]:
+    """(intrinsics, c2w (4, 4)) of camera ``view`` of ``scene`` (an io.dataset.SceneData), or
+    else of ``pose_file`` (read_pose_file; camera 0's intrinsics when it has none). InputError
+    for a view the scene does not have."""
+    from cloudstudio.io.errors import InputError
+
+    n = len(scene.c2w)
+    if view is not None:
+        if not 0 <= view < n:
+            raise InputError(f"--view {view} does not exist: the project has {n} cameras.",
+                             f"Use a number from 0 to {n - 1}.")
+        return scene.intrinsics[view], scene.c2w[view]
+    if pose_file is None:
+        raise ValueError("render_camera needs a view or a pose file")
+    return read_pose_file(pose_file, scene.intrinsics[0])

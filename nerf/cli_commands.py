@@ -14,22 +14,22 @@ viewport proxy, and exits 130; a Ctrl-C during --final-eval or the proxy stops t
 saved already). A second Ctrl-C aborts at once, and a run that has not stopped within
 io.interrupt.STOP_S of the first is ended there (the last checkpoint stays valid: every write is
 atomic).
-render: depth is written as a 16-bit PNG holding the distance along the ray in capture units x 1000
-(millimetres for metric captures), or as raw float32 when the output ends in .npy.
+render: the camera is io.geometry.render_camera's (a project camera or a pose file), the bytes
+io.render_output.encode_output's (depth: a 16-bit PNG holding the distance along the ray in capture
+units x 1000, millimetres for metric captures, or raw float32 when the output ends in .npy).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import io
-import json
 import sys
 from pathlib import Path
 
 
 def add_parsers(sub) -> None:
     """Add `train` and `render` to an argparse subparsers object."""
+    from cloudstudio.io.render_output import RENDER_OUTPUTS  # light: no numpy
     from cloudstudio.nerf.config import METHODS, PRESET_NAMES  # light: no torch
 
     p = sub.add_parser("train", help="train the radiance field (nerfacto) of a project",
@@ -68,7 +68,7 @@ def add_parsers(sub) -> None:
     src.add_argument("--pose", help='JSON file: {"c2w": 4x4 (capture frame, OpenCV axes), '
                      '"intrinsics": {width, height, fx, fy, cx, cy} (optional: camera 0\'s)}')
     p.add_argument("-o", "--out", required=True, help="output image (.png; .npy for raw depth)")
-    p.add_argument("--what", choices=("rgb", "depth", "accumulation"), default="rgb")
+    p.add_argument("--what", choices=RENDER_OUTPUTS, default="rgb")
     p.add_argument("--scale", type=float, default=1.0, help="resolution factor (0.5 = half size)")
     p.add_argument("--force", action="store_true", help="replace an existing output file (never the project's own files)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
@@ -294,52 +294,12 @@ def _train(args, project: Path, model_dir: Path, cfg, trainer) -> int:
 
 
 # --------------------------------------------------------------------------------- render
-def _camera(args: argparse.Namespace, project: Path):
-    from cloudstudio.io.cameras import Intrinsics
-    from cloudstudio.io.errors import InputError
-    from cloudstudio.nerf.data import load_project_scene
-
-    scene = load_project_scene(project)
-    if args.view is not None:
-        if not 0 <= args.view < len(scene):
-            raise InputError(f"--view {args.view} does not exist: the project has {len(scene)} cameras.",
-                             f"Use a number from 0 to {len(scene) - 1}.")
-        return scene.intrinsics[args.view], scene.c2w[args.view]
-    try:
-        doc = json.loads(Path(args.pose).read_text(encoding="utf-8"))
-        import numpy as np
-        c2w = np.asarray(doc["c2w"], np.float64).reshape(4, 4)
-        intr = Intrinsics.from_dict(doc["intrinsics"]) if "intrinsics" in doc else scene.intrinsics[0]
-    except (OSError, KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"Cannot read the pose file '{args.pose}' ({exc}).",
-                         'Give a JSON file like {"c2w": [[...4 numbers...] x4], "intrinsics": {...}}.') from exc
-    return intr, c2w
-
-
-def encode_output(view, what: str, suffix: str) -> bytes:
-    """Bytes of the chosen output (see module docstring for the depth encoding)."""
-    import numpy as np
-    from PIL import Image
-
-    arr = getattr(view, what)
-    if suffix == ".npy":
-        buf = io.BytesIO()
-        np.save(buf, arr.astype(np.float32))
-        return buf.getvalue()
-    if what == "rgb":
-        img = Image.fromarray(np.round(arr * 255).astype(np.uint8), "RGB")
-    elif what == "depth":
-        img = Image.fromarray(np.clip(np.round(arr * 1000), 0, 65535).astype(np.uint16))
-    else:
-        img = Image.fromarray(np.round(np.clip(arr, 0, 1) * 255).astype(np.uint8), "L")
-    buf = io.BytesIO()
-    img.save(buf, format="PNG")
-    return buf.getvalue()
-
-
 def cmd_render(args: argparse.Namespace) -> int:
     from cloudstudio.io.atomic import atomic_write_bytes
     from cloudstudio.io.errors import InputError
+    from cloudstudio.io.geometry import render_camera
+    from cloudstudio.io.render_output import encode_output
+    from cloudstudio.nerf.data import load_project_scene
     from cloudstudio.nerf.render_api import TrainedModel, render_view
 
     if not 0 < args.scale <= 4:
@@ -348,7 +308,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     project, out = Path(args.project), Path(args.out)
     from cloudstudio.io.project import check_output_file
     check_output_file(out, getattr(args, "force", False), project)
-    intr, c2w = _camera(args, project)
+    intr, c2w = render_camera(load_project_scene(project), args.view, args.pose)
     from cloudstudio.nerf.edit.active import active_checkpoint
     edited = active_checkpoint(project)  # the newest applied edit's field, else the base model
     tm = TrainedModel.load(project / "model", args.device) if edited is None else TrainedModel.load_file(edited, args.device)

@@ -1,7 +1,10 @@
 """io.geometry: ray distance <-> z-depth, back-projection against io.cameras.project, the normal
-flip, the default voxel and pose interpolation: known answers and round trips."""
+flip, the default voxel, pose interpolation and the camera to render: known answers and round
+trips."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -14,6 +17,8 @@ from cloudstudio.io.geometry import (
     face_cameras,
     interpolate_poses,
     poses_at,
+    read_pose_file,
+    render_camera,
     slerp_rotations,
     z_to_distance,
 )
@@ -140,3 +145,41 @@ def test_interpolate_poses_passes_the_keys_and_matches_pairwise_slerp() -> None:
         interpolate_poses(np.zeros((0, 4, 4)), 4)
     with pytest.raises(ValueError):
         interpolate_poses(keys, 4, "cubic")
+
+
+def _scene(n: int = 3):
+    from cloudstudio.io.dataset import SceneData
+    return SceneData([f"{i}.png" for i in range(n)], [INTR.scaled(1 + i) for i in range(n)],
+                     np.stack([_pose([0, 0, 0.1 * i], [i, 0, 0]) for i in range(n)]))
+
+
+def test_render_camera_is_a_scene_camera_or_a_pose_file(tmp_path) -> None:
+    from cloudstudio.io.errors import InputError
+    scene = _scene()
+    intr, c2w = render_camera(scene, 2)
+    assert intr == scene.intrinsics[2]
+    np.testing.assert_array_equal(c2w, scene.c2w[2])
+    for bad in (3, -1):
+        with pytest.raises(InputError, match=f"--view {bad} does not exist"):
+            render_camera(scene, bad)
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps({"c2w": C2W.tolist(), "intrinsics": INTR.scaled(0.5).to_dict()}))
+    intr, c2w = render_camera(scene, None, pose)
+    assert intr == INTR.scaled(0.5)
+    np.testing.assert_array_equal(c2w, C2W)  # JSON keeps float64 bit for bit
+    pose.write_text(json.dumps({"c2w": C2W.reshape(-1).tolist()}))  # flat, no intrinsics: camera 0's
+    intr, c2w = render_camera(scene, None, pose)
+    assert intr == scene.intrinsics[0]
+    np.testing.assert_array_equal(c2w, C2W)
+
+
+def test_read_pose_file_refuses_what_it_cannot_read(tmp_path) -> None:
+    from cloudstudio.io.errors import InputError
+    pose = tmp_path / "pose.json"
+    for text in ('{"c2w": [1, 2]}', '{"intrinsics": {}}', "not json", '{"c2w": "x"}',
+                 json.dumps({"c2w": np.eye(4).tolist(), "intrinsics": {"width": 3}})):
+        pose.write_text(text)
+        with pytest.raises(InputError, match="Cannot read the pose file"):
+            read_pose_file(pose, INTR)
+    with pytest.raises(InputError, match="Cannot read the pose file"):
+        read_pose_file(tmp_path / "missing.json", INTR)
