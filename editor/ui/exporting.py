@@ -6,7 +6,8 @@
   GLB stands upright, the file is read back and checked, an empty mesh is an error); the
   format follows the suffix (.obj, .ply, .glb).
 - ``flythrough_job(tm, cameras, path, ...)``: a job rendering the field along the capture path
-  (cameras in capture order, ``frames_per_camera`` frames blended between neighbours' poses) and
+  (cameras in capture order, ``frames_per_camera`` frames between neighbours' poses:
+  io.geometry.interpolate_poses, slerp rotations and linear centres) and
   writing an MP4 with OpenCV's mp4v codec, with progress per frame and Cancel;
   ``viewpoints_flythrough_job(tm, views, intr0, path, ...)`` the same through the saved
   viewpoints (editor.ui.viewpoints.interpolate_poses); both end in ``render_video_job``.
@@ -19,7 +20,6 @@ on a JobRunner worker; nothing here touches the GUI.
 from __future__ import annotations
 
 import io
-import itertools
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -70,24 +70,6 @@ def export_mesh_job(tm, cameras: Sequence, path: Path, project: Path | None = No
     return job
 
 
-def interpolate_path(c2ws: np.ndarray, frames_per_camera: int) -> list[np.ndarray]:
-    """Poses along the capture path: rotations by slerp, centres linearly, between neighbours."""
-    from scipy.spatial.transform import Rotation, Slerp
-    c2ws = np.asarray(c2ws, np.float64)
-    if len(c2ws) == 1 or frames_per_camera <= 1:
-        return [c for c in c2ws]
-    out = []
-    for a, b in itertools.pairwise(c2ws):
-        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))
-        for t in np.arange(frames_per_camera) / frames_per_camera:
-            m = np.eye(4)
-            m[:3, :3] = slerp([t]).as_matrix()[0]
-            m[:3, 3] = (1 - t) * a[:3, 3] + t * b[:3, 3]
-            out.append(m)
-    out.append(c2ws[-1].copy())
-    return out
-
-
 def _video_intrinsics(intr0, width: int):
     """intr0 scaled to `width` px, height even (mp4v needs even sizes), keeping the aspect."""
     scale = width / intr0.width
@@ -100,7 +82,9 @@ def flythrough_job(tm, cameras: Sequence, path: Path, width: int = 320, every: i
     cams = list(cameras)[::max(1, every)]
     if not cams:
         raise InputError("The project has no cameras to fly along.", "Open a project with cameras first.")
-    poses = interpolate_path(np.stack([c for _, c in cams]), frames_per_camera)
+    from cloudstudio.io.geometry import interpolate_poses
+    # linear centres between neighbours (the capture path itself), every camera bit for bit
+    poses = list(interpolate_poses(np.stack([c for _, c in cams]), frames_per_camera, "linear"))
     return render_video_job(tm, _video_intrinsics(cams[0][0], width), poses, path, fps)
 
 

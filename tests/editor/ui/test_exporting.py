@@ -25,16 +25,53 @@ def test_point_cloud_round_trip(tmp_path: Path) -> None:
         exporting.export_point_cloud(tmp_path / "q.ply", np.zeros((0, 3)), np.zeros((0, 3)))
 
 
-def test_interpolated_path_passes_through_cameras() -> None:
+def _run(job, timeout: float = 30):
+    bridge, events = QueueBridge(), []
+    JobRunner(bridge, events.append).start("job", job)
+    bridge.run_until(lambda: events and isinstance(events[-1], (JobFinished, JobFailed)), timeout)
+    return events[-1]
+
+
+def test_flythrough_path_is_io_geometrys_linear_path_through_the_cameras(tmp_path: Path, monkeypatch) -> None:
+    from cloudstudio.io.geometry import interpolate_poses
+    from cloudstudio.nerf import render_api
+    from scipy.spatial.transform import Rotation
+
+    seen = []
+
+    class View:
+        def __init__(self, intr):
+            self.rgb = np.zeros((intr.height, intr.width, 3), np.float32)
+
+    def fake_render(tm, intr, c2w, cancel=None):
+        seen.append(np.array(c2w))
+        return View(intr)
+
+    monkeypatch.setattr(render_api, "render_view", fake_render)
+    intr = Intrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
+    # two cameras 2 apart, the second turned 90 deg about z: halfway is x = 1 at 45 deg
     a, b = np.eye(4), np.eye(4)
     b[:3, 3] = [2.0, 0.0, 0.0]
-    b[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]   # 90 deg about z
-    poses = exporting.interpolate_path(np.stack([a, b]), 2)
-    assert len(poses) == 3
-    np.testing.assert_allclose(poses[1][:3, 3], [1.0, 0.0, 0.0])
-    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)      # halfway: 45 deg
-    np.testing.assert_allclose(poses[1][:3, :3], [[c, -s, 0], [s, c, 0], [0, 0, 1]], atol=1e-12)
-    np.testing.assert_allclose(poses[2], b)
+    b[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    assert isinstance(_run(exporting.flythrough_job(None, [(intr, a), (intr, b)], tmp_path / "f.mp4",
+                                                    width=32, frames_per_camera=2)), JobFinished)
+    assert len(seen) == 3
+    np.testing.assert_allclose(seen[1][:3, 3], [1.0, 0.0, 0.0])
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    np.testing.assert_allclose(seen[1][:3, :3], [[c, -s, 0], [s, c, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_array_equal(seen[0], a)
+    np.testing.assert_array_equal(seen[2], b)
+    # random cameras: the path is io.geometry's linear one, and passes every camera bit for bit
+    rng = np.random.default_rng(0)
+    keys = np.tile(np.eye(4), (4, 1, 1))
+    keys[:, :3, :3] = Rotation.random(4, random_state=1).as_matrix()
+    keys[:, :3, 3] = rng.normal(size=(4, 3))
+    for n in (1, 3):
+        seen.clear()
+        assert isinstance(_run(exporting.flythrough_job(None, [(intr, k) for k in keys], tmp_path / f"{n}.mp4",
+                                                        width=32, frames_per_camera=n)), JobFinished)
+        np.testing.assert_array_equal(np.stack(seen), interpolate_poses(keys, n, "linear"))
+        np.testing.assert_array_equal(np.stack(seen)[::n], keys)
 
 
 def test_flythrough_writes_a_decodable_mp4(tmp_path: Path, monkeypatch) -> None:
