@@ -55,6 +55,21 @@ def z_to_distance(z: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return (np.asarray(z, np.float64) * ray_lengths(intr)).astype(np.float32)
 
 
+def pixel_points(cols: np.ndarray, rows: np.ndarray, depth: np.ndarray, intr: Intrinsics,
+                 c2w: np.ndarray, ray_distance: bool = False) -> np.ndarray:
+    """World points (M, 3) float64 of the pixel centres (cols + 0.5, rows + 0.5) (M,) at
+    ``depth`` (M,): z-depth, or with ``ray_distance`` the distance along the unit pixel-centre
+    ray (z = t / |(x_n, y_n, 1)|)."""
+    x = (np.asarray(cols) + 0.5 - intr.cx) / intr.fx
+    y = (np.asarray(rows) + 0.5 - intr.cy) / intr.fy
+    z = np.asarray(depth, np.float64)
+    if ray_distance:
+        z = z / np.sqrt(x * x + y * y + 1.0)
+    x, y, z = np.broadcast_arrays(x, y, z)
+    cam = np.stack([x * z, y * z, z], -1).reshape(-1, 3)
+    return cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
+
+
 def backproject(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, stride: int = 1) -> np.ndarray:
     """World points (M, 3) float64 of the pixel centres with z-depth > 0 on a ``stride`` grid
     (rows and columns ``stride // 2, stride // 2 + stride, ...``), in row-major order (as
@@ -62,8 +77,7 @@ def backproject(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, stride: in
     v, u = np.mgrid[stride // 2:depth.shape[0]:stride, stride // 2:depth.shape[1]:stride]
     z = depth[v, u].astype(np.float64)
     hit = z > 0
-    cam = np.stack([(u + 0.5 - intr.cx) / intr.fx * z, (v + 0.5 - intr.cy) / intr.fy * z, z], -1)[hit]
-    return cam @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
+    return pixel_points(u[hit], v[hit], z[hit], intr, c2w)
 
 
 def backproject_distance(distance: np.ndarray, intr: Intrinsics, c2w: np.ndarray,

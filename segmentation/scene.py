@@ -121,15 +121,18 @@ class PanopticScene:
 
     def pick(self, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, u: float, v: float,
              ray_distance: bool = False) -> int:
-        """Segment id under pixel (u, v) (pixel coordinates, corner convention) or 0 if none."""
-        depth = _z_depth(depth, intr, ray_distance)
+        """Segment id under pixel (u, v) (pixel coordinates, corner convention) or 0 if none:
+        the pixel centre back-projected (io.geometry.pixel_points), then the nearest label."""
+        from cloudstudio.io.geometry import pixel_points
+
+        depth = np.asarray(depth)
+        if depth.shape != (intr.height, intr.width):
+            raise ValueError(f"depth is {depth.shape}, intrinsics say {(intr.height, intr.width)}")
         col, row = int(np.floor(u)), int(np.floor(v))
         if not (0 <= row < depth.shape[0] and 0 <= col < depth.shape[1]) or not depth[row, col] > 0:
             return 0
-        z = float(depth[row, col])
-        cam = np.array([(col + 0.5 - intr.cx) / intr.fx * z, (row + 0.5 - intr.cy) / intr.fy * z, z])
-        world = np.asarray(c2w)[:3, :3] @ cam + np.asarray(c2w)[:3, 3]
-        return int(self.field.lookup(world[None])[0])
+        world = pixel_points(np.array([col]), np.array([row]), depth[[row], [col]], intr, c2w, ray_distance)
+        return int(self.field.lookup(world)[0])
 
     def mask(self, seg_id: int, depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray,
              ray_distance: bool = False) -> np.ndarray:

@@ -16,6 +16,7 @@ from cloudstudio.io.geometry import (
     distance_to_z,
     face_cameras,
     interpolate_poses,
+    pixel_points,
     poses_at,
     read_pose_file,
     render_camera,
@@ -97,6 +98,22 @@ def test_ray_distance_and_z_depth_backprojections_agree() -> None:
     np.testing.assert_allclose(from_t, (o + d * t[..., None]).reshape(-1, 3), atol=1e-12)
     from_z = backproject(distance_to_z(t, INTR).astype(np.float64), INTR, C2W)
     np.testing.assert_allclose(from_z, from_t, atol=1e-5)  # float32 z
+
+
+def test_pixel_points_known_answer_and_both_depth_kinds() -> None:
+    # fx = fy = 2, cx = 2, cy = 0.5, identity camera: pixel (col 3, row 0) is x_n = 0.75, y_n = 0;
+    # z-depth 4 -> (3, 0, 4); a ray distance of 5 is the same point (|(0.75, 0, 1)| = 1.25)
+    intr = Intrinsics(4, 1, 2.0, 2.0, 2.0, 0.5)
+    np.testing.assert_allclose(pixel_points([3], [0], [4.0], intr, np.eye(4)), [[3, 0, 4]], atol=1e-15)
+    np.testing.assert_allclose(pixel_points([3], [0], [5.0], intr, np.eye(4), ray_distance=True),
+                               [[3, 0, 4]], atol=1e-15)
+    # every pixel: the same points as backproject (z-depth) and backproject_distance (ray distance)
+    rng = np.random.default_rng(3)
+    t = rng.uniform(0.5, 5.0, (INTR.height, INTR.width))
+    rows, cols = np.nonzero(t > 0)
+    np.testing.assert_array_equal(pixel_points(cols, rows, t[rows, cols], INTR, C2W), backproject(t, INTR, C2W))
+    np.testing.assert_allclose(pixel_points(cols, rows, t[rows, cols], INTR, C2W, ray_distance=True),
+                               backproject_distance(t, INTR, C2W), atol=1e-12)
 
 
 def test_face_cameras_turns_normals_towards_the_nearest_camera() -> None:

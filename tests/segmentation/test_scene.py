@@ -55,6 +55,27 @@ def test_pick_and_panoptic_mask() -> None:
     assert np.array_equal(sc.mask(2, d, intr, c2w), inst == 2)
 
 
+def test_pick_is_the_label_of_the_back_projected_pixel_centre() -> None:
+    from cloudstudio.io.geometry import backproject, z_to_distance
+    sc, intr, _ = _scene()
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.02, -0.01, 0.03]
+    d = _depth(intr)
+    d[::4, ::3] = 0.0  # no hit: 0
+    labels = np.zeros(d.shape, np.int64)
+    labels[d > 0] = sc.field.lookup(backproject(d, intr, c2w))  # every hit pixel, row-major
+    ray = z_to_distance(d, intr)
+    for row in range(intr.height):
+        for col in range(intr.width):
+            u, v = col + 0.25, row + 0.75  # anywhere inside the pixel picks its centre
+            assert sc.pick(d, intr, c2w, u, v) == labels[row, col]
+            assert sc.pick(ray, intr, c2w, u, v, ray_distance=True) == labels[row, col]
+    assert len(np.unique(labels)) == 4  # void, the wall and both objects were picked
+    assert sc.pick(d, intr, c2w, intr.width, 0) == 0 and sc.pick(d, intr, c2w, 0, -0.5) == 0
+    with pytest.raises(ValueError, match="intrinsics say"):
+        sc.pick(d[:, :-1], intr, c2w, 5, 5)
+
+
 def test_rename_merge_split_hide_bbox() -> None:
     sc, intr, c2w = _scene()
     sc.rename(2, "sofa", cls=6)
