@@ -16,7 +16,8 @@ nothing scores), depth_abs_rel_inside = median |z - z_gt| / z_gt of the edited f
 "outside" = the pixels beyond the object's mask grown by 8 px: psnr_outside_before (field before
 vs ground truth), psnr_outside_after (edited field vs ground truth without the object),
 drift_outside_db = before - after. "sweep": psnr_inside (and seconds) at re-optimisation step
-budgets, measured along the one run (``--no-sweep`` leaves it out).
+budgets, measured along the one run (``--no-sweep`` leaves it out); its renders are not counted in
+the sweep's seconds but do count against ``--reopt-seconds`` (the run's own clock).
 
 JSON keys (read by scripted checks): scene, op, object, segment, psnr_inside, psnr_inside_unedited,
 depth_abs_rel_inside, psnr_outside_before, psnr_outside_after, drift_outside_db, silhouette_iou

@@ -5,6 +5,7 @@
 - ``reoptimise``: the masked re-optimisation of a field on a set of changed pixels with targets
   and a region to empty, anchored by a replay of the unchanged pixels (shared with the update
   from a new capture);
+- ``delete``: the two together on a trained field and its RayDataset (``delete_from_field``);
 - ``active``: which checkpoint a project shows now (the base model or the newest edit's).
 
 This package imports only io and nerf: the labels come in as plain arrays and a lookup function
