@@ -428,6 +428,9 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
     result["scene_fit"] = trainer.fit.to_dict() if getattr(trainer, "fit", None) is not None else None
     from cloudstudio.nerf.evaluate import training_view_alignment
     # does the field reproduce its own photos, in place? (a shifted render means wrong cameras)
+    # held-out PSNR with each view's best per-channel gain: the share of the error that is exposure
+    result["test_psnr_exposure_fit"] = scores.mean_psnr_exposure_fit
+    result["test_exposure_gains"] = scores.gains
     result["train_view_alignment"] = training_view_alignment(trainer.model, train, views=3,
                                                              chunk=trainer.model.cfg.eval_num_rays_per_chunk)
     result["depth_loss_mult"] = trainer.cfg.model.losses.depth_loss_mult

@@ -189,8 +189,11 @@ def _report(trainer, summary, model_dir: Path, final_eval: bool) -> dict:
               f"({trainer.cfg.model.train_num_rays_per_batch / per_step:.0f} rays/s, device {trainer.device})")
     if final_eval and trainer.eval_data is not None:
         scores = evaluate_views(trainer.model, trainer.eval_data)
-        record.update(test_psnr=scores.mean_psnr, test_ssim=scores.mean_ssim)
-        print(f"Held-out views: PSNR {scores.mean_psnr:.2f} dB, SSIM {scores.mean_ssim:.4f}")
+        record.update(test_psnr=scores.mean_psnr, test_ssim=scores.mean_ssim,
+                      test_psnr_exposure_fit=scores.mean_psnr_exposure_fit)
+        print(f"Held-out views: PSNR {scores.mean_psnr:.2f} dB, SSIM {scores.mean_ssim:.4f} "
+              f"({scores.mean_psnr_exposure_fit:.2f} dB with each photo's exposure matched: the rest of "
+              "the gap is exposure the average appearance cannot know)")
     return record
 
 

@@ -13,7 +13,7 @@ Hand-written in torch (a few lines; skimage is not a dependency) so it also runs
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -85,6 +85,11 @@ class ViewScores:
     # with keep_depth: each view's rendered median depth (H, W) float32, distance along the
     # pixel's ray in MODEL units (divide by the model's scale for capture units)
     depths: list[np.ndarray] | None = None
+    # each view's PSNR after the least-squares gain per colour channel that maps the render onto
+    # the photo (``exposure_gain``): how much of the error is the photo's exposure, which a
+    # held-out view's average appearance embedding cannot know (nerfstudio evaluates without it)
+    psnr_exposure_fit: list[float] = field(default_factory=list)
+    gains: list[list[float]] = field(default_factory=list)
 
     @property
     def mean_psnr(self) -> float:
@@ -93,6 +98,10 @@ class ViewScores:
     @property
     def mean_ssim(self) -> float:
         return float(np.mean(self.ssim))
+
+    @property
+    def mean_psnr_exposure_fit(self) -> float:
+        return float(np.mean(self.psnr_exposure_fit))
 
 
 def evaluate_views(model, data, chunk: int | None = None, max_views: int | None = None,
@@ -111,9 +120,21 @@ def evaluate_views(model, data, chunk: int | None = None, max_views: int | None 
         gt = data.image(k)
         scores.psnr.append(psnr(img, gt))
         scores.ssim.append(ssim(img, gt))
+        gain = exposure_gain(img, gt)
+        scores.gains.append([round(float(g), 4) for g in gain])
+        scores.psnr_exposure_fit.append(psnr((img * torch.as_tensor(gain, dtype=img.dtype, device=img.device)).clamp(0, 1), gt))
         if keep_depth:
             scores.depths.append(out.depth.reshape(intr.height, intr.width).float().cpu().numpy())
     return scores
+
+
+def exposure_gain(pred, target) -> np.ndarray:
+    """(3,) per-channel gain g minimising |g * pred - target|^2 over the image (closed form
+    sum(p t) / sum(p p)); 1 where a channel of ``pred`` is black. Two (H, W, 3) images in [0, 1]."""
+    p = pred.detach().double().cpu().numpy() if isinstance(pred, torch.Tensor) else np.asarray(pred, np.float64)
+    t = target.detach().double().cpu().numpy() if isinstance(target, torch.Tensor) else np.asarray(target, np.float64)
+    num, den = (p * t).sum(axis=(0, 1)), (p * p).sum(axis=(0, 1))
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 1.0)
 
 
 def depth_errors(pred_z: list[np.ndarray], gt_z: list[np.ndarray]) -> dict:

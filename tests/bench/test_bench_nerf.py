@@ -70,6 +70,8 @@ def test_bench_nerf_tiny_scene(tmp_path) -> None:
     want["near_plane"] = 0.04  # --set
     assert doc["preset_config"] == json.loads(json.dumps(want)) and doc["overrides"] == ["near_plane=0.04"]
     assert doc["scene_fit"]["bounds"] == "contract" and "pose_refinement" in doc["scene_fit"]["reasons"]
+    # the exposure-matched PSNR can only be at least as good (the gain 1 is one of its choices)
+    assert doc["test_psnr_exposure_fit"] >= doc["test_psnr"] - 1e-6 and len(doc["test_exposure_gains"]) == 2
     align = doc["train_view_alignment"]  # the first three training views against their photos
     assert len(align["psnr"]) == len(align["shift_px"]) == 3 and align["max_shift_px"] >= 0
     assert len(doc["nerf_source_sha256"]) == 12 and doc["eval_rays"] == 512 and "render_ms" not in doc

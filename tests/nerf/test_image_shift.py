@@ -52,3 +52,14 @@ def test_shapes_must_match():
         image_shift(np.zeros((50, 60, 3)), np.zeros((50, 61, 3)))
     with pytest.raises(ValueError, match="does not fit"):
         image_shift(np.zeros((20, 20, 3)), np.zeros((20, 20, 3)), max_shift=8)
+
+
+def test_exposure_gain_is_the_least_squares_gain_per_channel():
+    from cloudstudio.nerf.evaluate import exposure_gain, psnr
+    render = _texture()
+    photo = render * np.array([0.7, 1.0, 1.25], np.float32)
+    gain = exposure_gain(render, photo)
+    np.testing.assert_allclose(gain, [0.7, 1.0, 1.25], rtol=1e-5)
+    assert psnr(render * gain, photo) > 80
+    black = np.zeros_like(render)
+    np.testing.assert_array_equal(exposure_gain(black, photo), [1.0, 1.0, 1.0])
