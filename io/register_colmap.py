@@ -87,18 +87,10 @@ def pairs_to_match(n_old: int, n_new: int, config: RegisterConfig) -> list[tuple
 
 def match(db: Path, names: Sequence[str], pairs: list[tuple[int, int]], config: RegisterConfig,
            progress: StageProgress | None, chunk: int = 200) -> None:
-    import pycolmap
-    mo = pycolmap.FeatureMatchingOptions()
-    mo.num_threads = config.num_threads
-    list_path = db.with_name("pairs.txt")
-    for start in range(0, len(pairs), chunk):
-        part = pairs[start:start + chunk]
-        list_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in part))
-        po = pycolmap.ImportedPairingOptions()
-        po.match_list_path = str(list_path)
-        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
-        if progress:
-            progress("matching", min(start + chunk, len(pairs)), len(pairs))
+    """Match ``pairs`` (indices into ``names``) with ingest's matcher (io.sfm.match_pair_list)."""
+    from cloudstudio.io.sfm import match_pair_list
+    match_pair_list(db, names, pairs, config.num_threads,
+                    None if progress is None else (lambda done, total: progress("matching", done, total)), chunk)
 
 
 def old_reconstruction(db: Path, old_names: Sequence[str], old_c2w: np.ndarray):

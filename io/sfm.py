@@ -191,12 +191,14 @@ def loop_pairs(c2w: np.ndarray, index: Sequence[int], points: np.ndarray, config
     return sorted(pairs)
 
 
-def _match_pairs(db: Path, frames: Sequence[Path], pairs: list[tuple[int, int]], config: SfMConfig,
-                 progress: Progress | None, chunk: int = 60) -> None:
+def match_pair_list(db: Path, names: Sequence[str], pairs: list[tuple[int, int]], num_threads: int,
+                    on_chunk=None, chunk: int = 60) -> None:
+    """Match the image pairs ``pairs`` (indices into ``names``, the database's image names) with
+    pycolmap on the CPU, ``chunk`` pairs per call (a pairs.txt beside ``db``); ``on_chunk(done,
+    total)`` after each (ingest's and the update registration's matching, io/register_colmap.py)."""
     import pycolmap
     mo = pycolmap.FeatureMatchingOptions()
-    mo.num_threads = config.num_threads
-    names = [p.name for p in frames]
+    mo.num_threads = num_threads
     list_path = db.with_name("pairs.txt")
     for start in range(0, len(pairs), chunk):
         part = pairs[start:start + chunk]
@@ -204,8 +206,14 @@ def _match_pairs(db: Path, frames: Sequence[Path], pairs: list[tuple[int, int]],
         po = pycolmap.ImportedPairingOptions()
         po.match_list_path = str(list_path)
         pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
-        if progress:
-            progress(min(start + chunk, len(pairs)), len(pairs), "matching")
+        if on_chunk is not None:
+            on_chunk(min(start + chunk, len(pairs)), len(pairs))
+
+
+def _match_pairs(db: Path, frames: Sequence[Path], pairs: list[tuple[int, int]], config: SfMConfig,
+                 progress: Progress | None, chunk: int = 60) -> None:
+    match_pair_list(db, [p.name for p in frames], pairs, config.num_threads,
+                    None if progress is None else (lambda done, total: progress(done, total, "matching")), chunk)
 
 
 def match(db: Path, frames: Sequence[Path], config: SfMConfig, kind: str,
