@@ -24,8 +24,8 @@ schedule (``warm_optimizers``). The fresh one at 3e-3 drifts less: on `cloudstud
 --scene room-living-1 --size 160 120 --max-steps 300 --reopt-steps 60 --test-views 3` the drift
 outside the edit was 1.54 dB with it and 3.80 dB with the warm one (whose lr is still ~1e-2 there);
 fresh at 1e-3 1.80 dB; without the depth terms 3.7 dB (floaters). With 20 % changed rays: 1.21 dB;
-+ the replay depth anchor at 0.1: 0.88 dB, at 0.5 (the default): 0.47 dB, psnr_inside 24.7 dB
-against 14.4 dB unedited, depth abs rel inside 1.0 %. One-off runs on a loaded machine, not kept as
++ the replay depth anchor at 0.1: 0.88 dB, 0.5: 0.47 dB, 1.0 (the default): 0.38 dB, 2.0: 0.41 dB;
+at 1.0 psnr_inside 24.8 dB against 14.4 dB unedited, depth abs rel inside 1.1 %. One-off runs on a loaded machine, not kept as
 results (a 300-step field at 160x120, not the issue's 5-minute 320x240 fields). The
 run stops at ``max_steps``, after ``max_seconds`` or when ``cancel`` is set; the model is changed
 in place (the caller keeps the state it started from: nerf.edit never writes over a checkpoint).
@@ -80,7 +80,7 @@ class ReoptConfig:
     empty_mult: float = 0.1
     empty_batch: int = 4096
     empty_threshold: float = 1.0  # model-unit density below which a point counts as empty already
-    anchor_depth_mult: float = 0.5  # replay rays: |expected depth - the field's before the edit| / it
+    anchor_depth_mult: float = 1.0  # replay rays: |expected depth - the field's before the edit| / it
     seed: int = 0
 
 
