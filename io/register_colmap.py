@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
-from cloudstudio.io.cameras import Intrinsics, c2w_to_colmap_matrix, intrinsics_to_colmap
+from cloudstudio.io.cameras import Intrinsics, c2w_to_colmap_matrix
 
 if TYPE_CHECKING:
     from cloudstudio.io.register import RegisterConfig
@@ -49,27 +49,8 @@ def extract(db: Path, image_root: Path, names: Sequence[str], intrinsics: Sequen
     eo.num_threads = config.num_threads
     eo.sift.max_num_features = config.max_features
     eo.sift.first_octave = _first_octave(config, intrinsics[0])
-    camera_ids: dict[Intrinsics, int] = {}
-    start = 0
-    while start < len(names):
-        stop = start + 1
-        while stop < len(names) and stop - start < batch and intrinsics[stop] == intrinsics[start]:
-            stop += 1
-        intr = intrinsics[start]
-        model, params = intrinsics_to_colmap(intr)
-        ro = pycolmap.ImageReaderOptions()
-        ro.camera_model = model
-        ro.camera_params = ",".join(repr(float(p)) for p in params)  # repr: exact round trip
-        ro.existing_camera_id = camera_ids.get(intr, -1)
-        pycolmap.extract_features(db, image_root, image_names=list(names[start:stop]),
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
-                                  extraction_options=eo, device=pycolmap.Device.cpu)
-        if intr not in camera_ids:
-            with pycolmap.Database.open(db) as database:
-                camera_ids[intr] = database.read_image_with_name(names[start]).camera_id
-        start = stop
-        if progress:
-            progress("features", stop, len(names))
+    from cloudstudio.io.triangulate import extract_with_cameras
+    extract_with_cameras(db, image_root, names, intrinsics, eo, progress, batch)
 
 
 def pairs_to_match(n_old: int, n_new: int, config: RegisterConfig) -> list[tuple[int, int]]:

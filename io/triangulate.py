@@ -140,6 +140,17 @@ def extract(db: Path, frames: Sequence[Path], intrinsics: Sequence[Intrinsics],
     eo.num_threads = config.num_threads
     eo.sift.max_num_features = config.max_features
     eo.sift.first_octave = _first_octave(config, frames)
+    extract_with_cameras(db, frames[0].parent, [p.name for p in frames], intrinsics, eo, progress, batch)
+
+
+def extract_with_cameras(db: Path, image_root: Path, names: Sequence[str], intrinsics: Sequence[Intrinsics],
+                         options, progress: StageProgress | None = None, batch: int = 8) -> None:
+    """SIFT (pycolmap FeatureExtractionOptions ``options``) of the images ``names`` under
+    ``image_root`` into `db`, in order, in runs of at most ``batch`` with equal intrinsics; one
+    COLMAP camera per distinct Intrinsics, holding our model and params (never estimated), shared
+    by every image with those intrinsics (looked up by the intrinsics, not the image). Also the
+    update registration's extraction (io/register_colmap.py)."""
+    import pycolmap
     camera_ids: dict[Intrinsics, int] = {}
     for start, stop in _runs(intrinsics, batch):
         intr = intrinsics[start]
@@ -148,15 +159,14 @@ def extract(db: Path, frames: Sequence[Path], intrinsics: Sequence[Intrinsics],
         ro.camera_model = model
         ro.camera_params = ",".join(repr(float(p)) for p in params)  # repr: exact round trip
         ro.existing_camera_id = camera_ids.get(intr, -1)
-        names = [p.name for p in frames[start:stop]]
-        pycolmap.extract_features(db, frames[0].parent, image_names=names,
+        pycolmap.extract_features(db, image_root, image_names=list(names[start:stop]),
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
-                                  extraction_options=eo, device=pycolmap.Device.cpu)
+                                  extraction_options=options, device=pycolmap.Device.cpu)
         if intr not in camera_ids:
             with pycolmap.Database.open(db) as database:
-                camera_ids[intr] = database.read_image_with_name(names[0]).camera_id
+                camera_ids[intr] = database.read_image_with_name(names[start]).camera_id
         if progress:
-            progress("features", stop, len(frames))
+            progress("features", stop, len(names))
 
 
 def match(db: Path, n_images: int, config: TriangulationConfig,
