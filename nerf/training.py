@@ -114,6 +114,8 @@ def train_stage(project: Path, trainer, cfg, resumed: bool, who: str = "train"):
     held throughout: a second training of the same project is refused, naming this one."""
     from cloudstudio.io.project import PROJECT_FILE, Project, project_lock
     from cloudstudio.nerf.trainer import CallbackPoint
+    from cloudstudio.nerf.edit.active import refuse_while_edited
+    refuse_while_edited(project, "training")
     proj = Project.open(project) if (Path(project) / PROJECT_FILE).is_file() else None
     stage = proj.stage("train") if proj is not None else contextlib.nullcontext({})
     try:

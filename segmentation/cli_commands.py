@@ -82,6 +82,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if not args.gt_depth:
         require_model(project)  # before anything is read
+        from cloudstudio.nerf.edit.active import refuse_while_edited
+        refuse_while_edited(project, "labelling")
     kind, reason = resolve_kind(getattr(args, "kind", "auto"), project)
     if reason:
         print(f"Segmenting as {'one object' if kind == 'object' else 'a room'}: {reason}.", file=sys.stderr)

@@ -83,6 +83,8 @@ def child_main(argv: list[str] | None = None) -> int:
         from cloudstudio.segmentation.labelling import make_source, require_model, resolve_kind, run_segment
         project = Path(args.project)
         require_model(project)
+        from cloudstudio.nerf.edit.active import refuse_while_edited
+        refuse_while_edited(project, "labelling")
         kind, reason = resolve_kind(settings.kind, project)
         emit("kind", kind=kind, reason=reason or f"--kind {kind}")
         src = make_source(project, kind, scale=settings.scale, max_views=settings.max_views, cancel=cancel,

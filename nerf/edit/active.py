@@ -37,3 +37,27 @@ def active_checkpoint(project: Path | str) -> Path | None:
                                    "the project's edits folder.")
             return target
     return None
+
+
+def applied_edits(project: Path | str) -> int:
+    """How many applied edits with a checkpoint PROJECT shows (0 without project.json)."""
+    path = Path(project) / "project.json"
+    try:
+        edits = json.loads(path.read_text(encoding="utf-8")).get("edits", []) if path.is_file() else []
+    except (OSError, ValueError, AttributeError):
+        return 0
+    return sum(1 for r in (edits if isinstance(edits, list) else [])
+               if isinstance(r, dict) and isinstance(r.get("checkpoint"), str) and r["checkpoint"])
+
+
+def refuse_while_edited(project: Path | str, action: str) -> None:
+    """ProjectError when PROJECT shows applied edits: training continues the base model and
+    labelling writes the base labels, so either would silently hide the user's edits (the edit
+    stack keeps its own field and labels; issue 19)."""
+    n = applied_edits(project)
+    if n:
+        from cloudstudio.io.errors import ProjectError
+        raise ProjectError(f"'{project}' shows {n} applied edit{'s' if n != 1 else ''} (cloudstudio object "
+                           f"{project} history); {action} works on the room before the edits and would hide them.",
+                           f"Undo the edits first (cloudstudio object {project} undo, once per edit; redo brings "
+                           "them back), or work on a copy of the project folder.")

@@ -188,7 +188,17 @@ def test_cli_lists_deletes_and_undoes(project, capsys) -> None:
     assert "already deleted" in capsys.readouterr().err
     assert main(["object", str(project), "history"]) == 0
     assert "applied" in capsys.readouterr().out
+    # training or labelling now would work on the room before the edit and hide it: refused
+    before = (project / "project.json").read_bytes()
+    for cmd in (["train", str(project), "--max-steps", "1", "-q"], ["segment", str(project)]):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err
+        assert "1 applied edit" in err and "undo" in err, err
+    assert (project / "project.json").read_bytes() == before
     assert main(["object", str(project), "undo"]) == 0
     assert "Undid: delete object 2" in capsys.readouterr().out
+    from cloudstudio.nerf.edit.active import applied_edits, refuse_while_edited
+    assert applied_edits(project) == 0
+    refuse_while_edited(project, "training")  # nothing to hide any more: allowed
     assert main(["objects", str(project), "--json"]) == 0
     assert CHAIR in [r["id"] for r in json.loads(capsys.readouterr().out)]
