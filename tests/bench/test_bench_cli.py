@@ -10,7 +10,7 @@ import pytest
 from cloudstudio import cli
 
 SUITES = ["sfm", "hashgrid", "nerf", "nerf-lockstep", "calibration", "panoptic", "panoptic-real", "export",
-          "session", "editor"]
+          "edit", "session", "editor"]
 
 
 def _subcommands(parser: argparse.ArgumentParser) -> dict:
@@ -28,6 +28,8 @@ def test_every_suite_is_registered_in_order_with_its_flags() -> None:
     assert (args.minutes, args.source, args.scale, args.no_sweep) == (3.0, "nerf", None, False)
     args = parser.parse_args(["bench", "panoptic-real", "--work", "w"])
     assert (args.capture, args.minutes, args.image_scale) == ("all", 3.0, 0.25)
+    args = parser.parse_args(["bench", "edit", "--scene", "room-living-1", "--op", "delete", "--json", "j"])
+    assert (args.scene, args.op) == ("room-living-1", "delete") and callable(args.func)
     args = parser.parse_args(["bench", "session"])
     assert (args.viewers, args.seconds, args.scene_mb, args.nat) == (3, 10.0, 8.0, None)
     args = parser.parse_args(["bench", "editor", "proj"])
