@@ -431,6 +431,13 @@ def run_bench(args, scene_overrides: dict | None = None, eval_rays: int | None =
     # held-out PSNR with each view's best per-channel gain: the share of the error that is exposure
     result["test_psnr_exposure_fit"] = scores.mean_psnr_exposure_fit
     result["test_exposure_gains"] = scores.gains
+    if trainer.model.field.embedding_appearance is not None:
+        # each held-out view with its nearest training camera's appearance (exposure) instead of
+        # the average: what a user sees rendering from near a capture camera (nerfstudio: average)
+        near = evaluate_views(trainer.model, held, trainer.model.cfg.eval_num_rays_per_chunk, max_views=max_views,
+                              appearance_from=train)
+        result["test_psnr_nearest_appearance"] = near.mean_psnr
+        result["test_ssim_nearest_appearance"] = near.mean_ssim
     result["train_view_alignment"] = training_view_alignment(trainer.model, train, views=3,
                                                              chunk=trainer.model.cfg.eval_num_rays_per_chunk)
     result["depth_loss_mult"] = trainer.cfg.model.losses.depth_loss_mult

@@ -105,16 +105,25 @@ class ViewScores:
 
 
 def evaluate_views(model, data, chunk: int | None = None, max_views: int | None = None,
-                   keep_depth: bool = False) -> ViewScores:
+                   keep_depth: bool = False, appearance_from=None) -> ViewScores:
     """PSNR and SSIM of every image of ``data`` (a RayDataset, usually the held-out views) rendered
-    by ``model`` in eval mode; ``keep_depth`` also keeps each view's rendered depth."""
-    from cloudstudio.nerf.model import render_in_chunks
+    by ``model`` in eval mode; ``keep_depth`` also keeps each view's rendered depth. By default a
+    view is rendered with the average appearance embedding (nerfstudio's eval); with
+    ``appearance_from`` (the training RayDataset, same model frame) each view takes the appearance
+    of its nearest training camera (nerf.model.nearest_training_image: a video's neighbouring
+    frame, whose exposure it most likely shares)."""
+    import contextlib
+
+    from cloudstudio.nerf.model import appearance_of, nearest_training_image, render_in_chunks
 
     device = next(model.parameters()).device
     scores = ViewScores([], [], [] if keep_depth else None)
     for k in range(len(data) if max_views is None else min(max_views, len(data))):
         b = data.image_rays(k).to(device)
-        out = render_in_chunks(model, model.make_rays(b.origins, b.directions, None), chunk)
+        like = (contextlib.nullcontext() if appearance_from is None else
+                appearance_of(model, nearest_training_image(appearance_from.c2w, data.c2w[k])))
+        with like:
+            out = render_in_chunks(model, model.make_rays(b.origins, b.directions, None), chunk)
         intr = data.intrinsics[k]
         img = out.rgb.reshape(intr.height, intr.width, 3).clamp(0, 1)
         gt = data.image(k)

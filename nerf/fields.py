@@ -130,6 +130,9 @@ class NerfactoField(nn.Module):
         self.mlp_base = mlp(self.encoding.out_dim, 1 + cfg.geo_feat_dim, cfg.hidden_dim, cfg.num_layers)
         self.appearance_dim = cfg.appearance_embed_dim if cfg.use_appearance_embedding else 0
         self.embedding_appearance = nn.Embedding(max(num_images, 1), self.appearance_dim) if self.appearance_dim else None
+        # eval only: render with training image k's appearance instead of the average (None: the
+        # average, nerfstudio's eval); set through nerf.model.appearance_of, never saved
+        self.eval_appearance_index: int | None = None
         in_color = cfg.sh_degree**2 + cfg.geo_feat_dim + self.appearance_dim
         self.mlp_head = mlp(in_color, 3, cfg.hidden_dim_color, cfg.num_layers_color)
         self.set_bf16_heads(cfg.mlp_bf16)
@@ -164,6 +167,8 @@ class NerfactoField(nn.Module):
             if camera_indices is None:
                 raise ValueError("camera indices are needed for the appearance embedding in training")
             return self.embedding_appearance(camera_indices.reshape(-1))
+        if self.eval_appearance_index is not None:
+            return self.embedding_appearance.weight[self.eval_appearance_index].expand(n, -1)
         if self.cfg.use_average_appearance_embedding:
             return self.embedding_appearance.weight.mean(dim=0).expand(n, -1)
         return torch.zeros(n, self.appearance_dim, dtype=like.dtype, device=like.device)

@@ -21,6 +21,7 @@ Depths are distances along unit ray directions in model units.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -261,3 +262,34 @@ def render_in_chunks(model: NerfactoModel, rays: RayBundle, chunk: int | None = 
     return RenderOutputs(rgb=torch.cat([p.rgb for p in parts]), accumulation=torch.cat([p.accumulation for p in parts]),
                          depth=torch.cat([p.depth for p in parts]),
                          expected_depth=torch.cat([p.expected_depth for p in parts]))
+
+
+@contextlib.contextmanager
+def appearance_of(model: NerfactoModel, image: int | None):
+    """Within the block, eval renders use training image ``image``'s appearance embedding (its
+    exposure and white balance) instead of the average; None, or a field without the embedding,
+    changes nothing. Training forwards always use their own rays' images. Thread affinity: the
+    thread that renders with ``model``."""
+    f = model.field
+    if image is None or getattr(f, "embedding_appearance", None) is None:
+        yield
+        return
+    if not 0 <= int(image) < f.embedding_appearance.num_embeddings:
+        raise ValueError(f"image {image} is not a training image (0..{f.embedding_appearance.num_embeddings - 1})")
+    before = f.eval_appearance_index
+    f.eval_appearance_index = int(image)
+    try:
+        yield
+    finally:
+        f.eval_appearance_index = before
+
+
+def nearest_training_image(train_c2w: np.ndarray, c2w: np.ndarray) -> int:
+    """Index of the training camera (train_c2w (N, 4, 4)) nearest to the camera c2w (4, 4): the
+    smallest centre distance plus the extent-scaled angle between viewing directions (a video's
+    neighbouring frame: its exposure is the likeliest for this view)."""
+    centres, dirs = train_c2w[:, :3, 3], train_c2w[:, :3, 2]
+    extent = float(np.ptp(centres, axis=0).max()) or 1.0
+    dist = np.linalg.norm(centres - c2w[:3, 3], axis=1) / extent
+    angle = np.arccos(np.clip(dirs @ c2w[:3, 2], -1.0, 1.0))
+    return int(np.argmin(dist + angle / np.pi))
