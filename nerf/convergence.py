@@ -79,7 +79,9 @@ class ConvergenceWatch:
         self.observe_batch(progress.psnr)
         if self.said or progress.step % self.every != 0 or trainer.eval_data is None:
             return None
-        if self.observe(progress.step, trainer.evaluate()):
+        h = trainer.history  # the trainer's own evaluation of this step, when it just made one
+        value = h[-1][2] if h and h[-1][0] == progress.step else trainer.evaluate()
+        if self.observe(progress.step, value):
             return diagnose(trainer, self.evals, self.train_psnr)
         return None
 

@@ -21,33 +21,35 @@ def active_checkpoint(project: Path | str) -> Path | None:
 
     root = Path(project)
     path = root / "project.json"
-    if not path.is_file():
+    checkpoints = _checkpoints(root)
+    if not checkpoints:
         return None
-    try:
-        edits = json.loads(path.read_text(encoding="utf-8")).get("edits", [])
-    except (OSError, ValueError, AttributeError):
-        return None  # Project.open reports a damaged project.json where it matters
-    for record in reversed(edits if isinstance(edits, list) else []):
-        rel = record.get("checkpoint") if isinstance(record, dict) else None
-        if isinstance(rel, str) and rel:
-            target = (root / rel).resolve()
-            if root.resolve() not in target.parents or not target.is_file():
-                raise ProjectError(f"The edit checkpoint '{rel}' named in '{path}' is missing or outside the "
-                                   "project.", "Undo that edit (`cloudstudio object PROJECT undo`) or restore "
-                                   "the project's edits folder.")
-            return target
-    return None
+    rel = checkpoints[-1]  # the newest applied edit's
+    target = (root / rel).resolve()
+    if root.resolve() not in target.parents or not target.is_file():
+        raise ProjectError(f"The edit checkpoint '{rel}' named in '{path}' is missing or outside the "
+                           "project.", "Undo that edit (`cloudstudio object PROJECT undo`) or restore "
+                           "the project's edits folder.")
+    return target
 
 
 def applied_edits(project: Path | str) -> int:
     """How many applied edits with a checkpoint PROJECT shows (0 without project.json)."""
-    path = Path(project) / "project.json"
+    return len(_checkpoints(Path(project)))
+
+
+def _checkpoints(root: Path) -> list[str]:
+    """The project-relative checkpoints of the applied edits in project.json, oldest first ([]
+    without the file; a damaged one is reported by Project.open where it matters)."""
+    path = root / "project.json"
+    if not path.is_file():
+        return []
     try:
-        edits = json.loads(path.read_text(encoding="utf-8")).get("edits", []) if path.is_file() else []
+        edits = json.loads(path.read_text(encoding="utf-8")).get("edits", [])
     except (OSError, ValueError, AttributeError):
-        return 0
-    return sum(1 for r in (edits if isinstance(edits, list) else [])
-               if isinstance(r, dict) and isinstance(r.get("checkpoint"), str) and r["checkpoint"])
+        return []
+    return [r["checkpoint"] for r in (edits if isinstance(edits, list) else [])
+            if isinstance(r, dict) and isinstance(r.get("checkpoint"), str) and r["checkpoint"]]
 
 
 def refuse_while_edited(project: Path | str, action: str) -> None:
